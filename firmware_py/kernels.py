@@ -1,0 +1,216 @@
+"""Discrete controller kernels: one class per method, one fused matvec per step.
+
+Every method's step has the same shape (see firmware_py/realization.py for the semantics):
+
+    sigma = S [zeta; y]                        (the switching variable(s); none for the linear method)
+    s     = sign(sigma)  or  clip(sigma / w, -1, 1)   (w: one-step decrement, rho h for the DSMC)
+    zeta <- M [zeta; y; s]                     (M = [Phi | Gamma_y | Gamma_s], fused)
+    u     = quantize(saturate(zeta[-1] + u_r))  and zeta[-1] = u - u_r   (the observer uses the applied u)
+
+so the hot loop is written once, in `SampledKernel.step`, and the method classes differ in how
+they are built, in what they log and in which switching laws they allow. A step allocates
+nothing: every operand is a preallocated buffer, every ufunc writes with `out=` into a buffer
+that is not among its inputs (an aliased `out=` leaves numpy's fast path and mallocs per call).
+
+Set-point regulation (Section 5.1): the kernel works in deviations from the equilibrium
+(x_r, u_r) = r (x_r_per_m, u_r_per_m) of the gain file; y enters as y - C x_r.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_py.gainfile import GainFile
+
+SWITCHING_LAWS = ("sign", "projected")
+DEFAULT_U_QUANTUM_V = 0.001
+"""the voltage command's resolution on the bus (1 mV), see firmware_py.protocol"""
+
+
+_RINT_MAGIC = 6755399441055744.0
+
+
+class KernelConfigError(ValueError):
+    """A kernel option that does not fit the gain file."""
+
+
+class SampledKernel:
+    """The shared allocation-free step; use the per-method subclasses.
+
+    :param switching: "sign" (the paper's discontinuous law) or "projected"
+        (s = clip(sigma / (rho h), -1, 1): the implicit discretization of sign, which puts sigma
+        exactly on zero in one step once |sigma| <= rho h and removes discretization chattering)
+    :param u_max_v: voltage limit, volts (default: the gain file's `limits.u_max_v`)
+    :param u_quantum_v: command resolution, volts; 0 disables quantization
+    """
+
+    method = ""
+    allowed_switching: tuple[str, ...] = ("sign",)
+
+    def __init__(self, gf: GainFile, *, switching: str = "sign", u_max_v: float | None = None,
+                 u_quantum_v: float = DEFAULT_U_QUANTUM_V) -> None:
+        if gf.method != self.method:
+            raise KernelConfigError(f"{type(self).__name__} runs method {self.method!r}, the gain file is {gf.method!r}")
+        if switching not in self.allowed_switching:
+            raise KernelConfigError(f"switching {switching!r} is not available for {self.method}; "
+                                    f"valid: {', '.join(self.allowed_switching)}")
+        d = gf.discrete
+        self.gain_file = gf
+        self.h = gf.h
+        self.switching = switching
+        self.u_max_v = float(gf.u_max_v if u_max_v is None else u_max_v)
+        if not self.u_max_v > 0:
+            raise KernelConfigError(f"u_max_v must be > 0 volts, got {u_max_v}")
+        self.u_quantum_v = float(u_quantum_v)
+        if self.u_quantum_v < 0:
+            raise KernelConfigError(f"u_quantum_v must be >= 0 volts, got {u_quantum_v}")
+        # the bus codec computes raw = round(v * (1/q)), v = raw / (1/q) with 1/q an integer
+        # (firmware_py.protocol): the kernel does the same operations, bit for bit
+        self._u_inv_quantum = float(round(1.0 / self.u_quantum_v)) if self.u_quantum_v > 0 else 0.0
+        nz = d.Phi.shape[0]
+        p = d.Gamma_y.shape[1]
+        ns = d.Gamma_s.shape[1]
+        self.n_zeta, self.n_y, self.n_s = nz, p, ns
+        # w = [zeta; y; s], the one input vector of the fused update. Two of them, used in
+        # turn: the update of one writes the next state into the other, so no output of a
+        # ufunc is ever one of its inputs and no copy-back is needed.
+        self._bufs = []
+        for _ in range(2):
+            w = np.zeros(nz + p + ns)
+            self._bufs.append((w, w[:nz], w[nz:nz + p], w[:nz + p], w[nz + p:]))
+        self._cur = 0
+        self._M = np.ascontiguousarray(np.hstack([d.Phi, d.Gamma_y, d.Gamma_s]))
+        self._S = np.ascontiguousarray(np.hstack([d.S_zeta, d.S_y])) if ns else np.zeros((0, nz + p))
+        self.sigma = np.zeros(ns)
+        """the switching variable(s) of the last step"""
+        self._sigma_scaled = np.zeros(ns)
+        self._sigma_lo = np.zeros(ns)
+        self._ones = np.ones(ns)          # arrays, not Python floats: a scalar operand is
+        self._minus_ones = -np.ones(ns)   # converted to a fresh 0-d array on every call
+        width = np.asarray(d.switch_width, float)
+        if switching == "projected":
+            if not np.all(width > 0):
+                raise KernelConfigError(f"projected switching needs a positive one-step width, got {width}")
+        self._inv_width = 1.0 / width if switching == "projected" else np.zeros(ns)
+        self._u_index = nz - 1
+        self.u = np.zeros(1)
+        """the command to send (volts), shape (1,): written in place by every step"""
+        self._T_xhat = np.ascontiguousarray(d.T_xhat)
+        self.xhat = np.zeros(d.T_xhat.shape[0])
+        self._y_r = np.zeros(p)
+        self._u_r = 0.0
+        self._x_r_per_m = gf.x_r_per_m.copy()
+        self._C = gf.C.copy()
+        self.reference_m = 0.0
+
+    # -- state handling (not on the hot path) -------------------------------------------------
+    def reset(self, xhat0: np.ndarray | None = None, u0_v: float = 0.0) -> None:
+        """Initial state (5.6: x_hat0 = 0, u0 = 0); x_hat0 in plant coordinates."""
+        for b in self._bufs:
+            b[0][:] = 0.0
+        zeta = self.zeta
+        if xhat0 is not None:
+            T = self._T_xhat[:, : self.n_zeta - 1]
+            zeta[: self.n_zeta - 1] = np.linalg.lstsq(T, np.asarray(xhat0, float) - self._x_r_per_m * self.reference_m, rcond=None)[0]
+        zeta[-1] = u0_v - self._u_r
+        self.u[0] = u0_v
+
+    def set_reference(self, r_m: float) -> None:
+        """Move the second mass's set-point to r metres; the state is shifted, not reset."""
+        dr = float(r_m) - self.reference_m
+        if dr == 0.0:
+            return
+        T = self._T_xhat[:, : self.n_zeta - 1]
+        dx = self._x_r_per_m * dr
+        zeta = self.zeta
+        zeta[: self.n_zeta - 1] -= np.linalg.lstsq(T, dx, rcond=None)[0]
+        zeta[-1] -= self.gain_file.u_r_per_m * dr
+        self.reference_m = float(r_m)
+        self._y_r[:] = self._C @ (self._x_r_per_m * self.reference_m)
+        self._u_r = self.gain_file.u_r_per_m * self.reference_m
+
+    @property
+    def zeta(self) -> np.ndarray:
+        """The controller state [states; u - u_r] (a view; do not write)."""
+        return self._bufs[self._cur][1]
+
+    # -- the hot path ---------------------------------------------------------------------------
+    def step(self, y: np.ndarray) -> np.ndarray:
+        """One control period: y (2,) in metres, sampled at t_k -> the command (volts) for t_(k+1).
+
+        Returns `self.u`, the same (1,) buffer every call. Allocates nothing: four or five
+        numpy calls on preallocated buffers, and the saturation/quantization of the one
+        scalar in Python floats (from CPython's float free list, never the allocator).
+        """
+        w, _zeta, w_y, w_zy, w_s = self._bufs[self._cur]
+        self._cur ^= 1
+        nxt = self._bufs[self._cur]
+        np.subtract(y, self._y_r, out=w_y)
+        if self.n_s:
+            np.dot(self._S, w_zy, out=self.sigma)
+            if self.switching == "sign":
+                np.sign(self.sigma, out=w_s)
+            else:
+                np.multiply(self.sigma, self._inv_width, out=self._sigma_scaled)
+                np.maximum(self._sigma_scaled, self._minus_ones, out=self._sigma_lo)
+                np.minimum(self._sigma_lo, self._ones, out=w_s)
+        zeta_next = nxt[1]
+        np.dot(self._M, w, out=zeta_next)
+        # the actuator: saturate to the drive's limit and quantize to the bus resolution, so
+        # that the observer integrates exactly the voltage the drive applies
+        i = self._u_index
+        u_r = self._u_r
+        v = zeta_next.item(i) + u_r
+        if v > self.u_max_v:
+            v = self.u_max_v
+        elif v < -self.u_max_v:
+            v = -self.u_max_v
+        inv = self._u_inv_quantum
+        if inv > 0.0:
+            # round half to even without creating an int (round() would allocate one):
+            # adding 1.5 * 2**52 leaves no fraction bits, so IEEE arithmetic rounds for us
+            v = ((v * inv + _RINT_MAGIC) - _RINT_MAGIC) / inv
+        self.u[0] = v
+        zeta_next[i] = v - u_r
+        return self.u
+
+    def estimate(self) -> np.ndarray:
+        """x_hat (5,) in plant coordinates for the current state, into `self.xhat` (for logs)."""
+        np.dot(self._T_xhat, self.zeta, out=self.xhat)
+        return self.xhat
+
+
+class AemDsmcKernel(SampledKernel):
+    """Method 3, the proposed controller: observer (3) + DSMC (12)-(13), gains from the AEM."""
+
+    method = "aem-dsmc"
+    allowed_switching = SWITCHING_LAWS
+
+
+class SfSmcKernel(SampledKernel):
+    """Method 1: SF-SMC (32)-(34) on the Luenberger observer (31); sign only (the low-pass
+    filter of (34) is itself the paper's remedy for chattering)."""
+
+    method = "sf-smc"
+
+
+class LqrSmoKernel(SampledKernel):
+    """Method 2: LQR (39) on the sliding mode observer (35)-(37); s = sign(y - x_bar2), or its
+    projection with width R_s h."""
+
+    method = "lqr-smo"
+    allowed_switching = SWITCHING_LAWS
+
+
+class PolePlacementKernel(SampledKernel):
+    """Method 4: linear u = -K x_hat on the Luenberger observer (31); nothing switches."""
+
+    method = "pole-placement"
+    allowed_switching = ("sign", "projected")   # accepted and meaningless: there is no sigma
+
+
+KERNELS: dict[str, type[SampledKernel]] = {k.method: k for k in (AemDsmcKernel, SfSmcKernel, LqrSmoKernel, PolePlacementKernel)}
+
+
+def make_kernel(gf: GainFile, **options) -> SampledKernel:
+    """The kernel for the gain file's method."""
+    return KERNELS[gf.method](gf, **options)

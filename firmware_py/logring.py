@@ -1,0 +1,498 @@
+"""Shared-memory record rings: the hand-off from a real-time loop to the logger process.
+
+A channel ("/timing", "/controller", ...) is a declared list of 8-byte fields
+(float64 or int64, scalars or fixed-length arrays).  One row is ``width`` 8-byte words;
+the loop fills a preallocated float64 row (int64 fields are written through an int64
+view of the same memory, so their bits travel untouched) and calls ``Ring.write``.
+
+Why a ring and not a Queue: ``json.dumps`` + ``mcap.Writer.add_message`` cost ~8 us per
+message and a chunk flush blocks for milliseconds, so encoding must live in another
+process; a Queue pickles in a feeder thread of the producer (GIL contention, allocation).
+A ring write is one copy of a row into a precomputed slot view plus one int64
+store of the index: no allocation that outlives the call, never blocks.
+
+Layout of one segment (``multiprocessing.shared_memory``), all little-endian int64::
+
+    header  64 words   magic, version, capacity, width, head, tail, dropped, closed, pid, ...
+    spec    4096 bytes JSON {"topic", "fields", "time_field"} so that an attacher needs
+                       nothing but the segment name
+    data    capacity * width * 8 bytes
+
+Single producer, single consumer.  ``head`` (rows published, only the producer writes it)
+and ``tail`` (rows consumed, only the consumer writes it) are monotonic counts on separate
+cache lines.  The producer copies the row first and stores ``head`` afterwards; the
+consumer loads ``head`` first and the rows afterwards.  On x86-64 (TSO: stores are not
+reordered with stores, loads not with loads) that program order is the needed
+release/acquire; aligned 8-byte stores are atomic.  CPython offers no fences, so on a
+weakly ordered CPU (aarch64) this protocol would need one.
+
+Events (state changes, faults, text) use the same machinery: ``EventRing`` is a ``Ring``
+of 256-byte slots holding UTF-8 JSON.  They are rare and off the hot path (``emit``
+allocates), but sharing the ring means the logger drains them like any channel and the
+last events before a producer crash are still in shared memory when the logger looks.
+
+Resource tracker (Python 3.11): ``SharedMemory(name=..., create=False)`` registers the
+segment with the *attaching* process's resource tracker, which unlinks it (and warns of a
+"leak") when that process exits, and ``resource_tracker.unregister`` from a process that
+shares the owner's tracker (a ``spawn`` child) would remove the owner's registration.
+So only the creator uses ``SharedMemory`` (tracked: a crashed creator's tracker still
+unlinks the segment); attachers open it with ``shm_open`` + ``mmap`` and never register,
+the equivalent of 3.13's ``track=False``.
+"""
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import re
+import secrets
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from typing import Iterable
+
+import numpy as np
+
+try:  # the C module behind multiprocessing.shared_memory (POSIX)
+    import _posixshmem
+except ImportError:  # pragma: no cover - non-POSIX
+    _posixshmem = None
+
+__all__ = [
+    "Field", "ChannelSpec", "Record", "Ring", "EventRing", "TIMING_FIELDS",
+    "CONTROLLER_FIELDS", "PLANT_FIELDS", "CAN_FIELDS", "EVENT_SLOT_BYTES",
+]
+
+_MAGIC = 0x4453_4D43_5249_4E47  # "DSMCRING"
+_VERSION = 1
+_HEADER_WORDS = 64
+_SPEC_BYTES = 4096
+_DATA_OFFSET = _HEADER_WORDS * 8 + _SPEC_BYTES
+
+# header word indices; HEAD and TAIL on their own 64-byte cache lines
+_H_MAGIC, _H_VERSION, _H_CAPACITY, _H_WIDTH, _H_SPEC_LEN, _H_PID, _H_CLOSED = range(7)
+_H_HEAD = 8
+_H_DROPPED = 9
+_H_TAIL = 16
+_H_ATTACHED = 24  # pid of the consumer once it has mapped the segment
+
+_KINDS = {"f8": np.float64, "i8": np.int64, "hex8": np.int64}
+
+EVENT_SLOT_BYTES = 256
+
+
+@dataclass(frozen=True)
+class Field:
+    """One declared field: ``kind`` 'f8' (float64), 'i8' (int64) or 'hex8' (8 raw bytes,
+    logged as a hex string); ``length`` 0 for a scalar, n for a fixed array of n."""
+
+    name: str
+    kind: str = "f8"
+    length: int = 0
+    unit: str = ""
+
+    @property
+    def words(self) -> int:
+        return max(self.length, 1)
+
+
+def _parse_field(f) -> Field:
+    """Accept Field, ("name", "kind"[, length]) or "name" / "name[n]" / "name:i8"."""
+    if isinstance(f, Field):
+        fld = f
+    elif isinstance(f, str):
+        m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?(?::(f8|i8|hex8))?", f)
+        if not m:
+            raise ValueError(f"field {f!r}: expected 'name', 'name[n]' or 'name:i8'")
+        fld = Field(m.group(1), m.group(3) or "f8", int(m.group(2) or 0))
+    else:
+        fld = Field(*f)
+    if fld.kind not in _KINDS:
+        raise ValueError(f"field {fld.name!r}: kind {fld.kind!r}, expected one of {sorted(_KINDS)}")
+    if fld.length < 0:
+        raise ValueError(f"field {fld.name!r}: length {fld.length}, expected >= 0")
+    return fld
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """A channel's declaration: MCAP topic, fields and which field is the time stamp
+    (an 'i8' field in ns, or an 'f8' field in s)."""
+
+    topic: str
+    fields: tuple[Field, ...]
+    time_field: str
+    kind: str = "rows"  # "rows" or "events"
+
+    @staticmethod
+    def make(topic: str, fields: Iterable, time_field: str | None = None,
+             kind: str = "rows") -> "ChannelSpec":
+        flds = tuple(_parse_field(f) for f in fields)
+        if not flds:
+            raise ValueError(f"channel {topic!r}: no fields declared")
+        names = [f.name for f in flds]
+        if len(set(names)) != len(names):
+            raise ValueError(f"channel {topic!r}: duplicate field names in {names}")
+        tf = time_field or flds[0].name
+        tfld = {f.name: f for f in flds}.get(tf)
+        if tfld is None or tfld.length != 0 or tfld.kind == "hex8":
+            raise ValueError(f"channel {topic!r}: time_field {tf!r} must be a scalar f8 (s) or i8 (ns) field")
+        return ChannelSpec(topic, flds, tf, kind)
+
+    @property
+    def width(self) -> int:
+        return sum(f.words for f in self.fields)
+
+    @property
+    def dtype(self) -> np.dtype:
+        """Packed structured dtype of one row (itemsize == 8 * width)."""
+        return np.dtype([(f.name, _KINDS[f.kind], (f.length,)) if f.length else (f.name, _KINDS[f.kind])
+                         for f in self.fields])
+
+    def offsets(self) -> dict[str, tuple[int, int]]:
+        """field name -> (first word, number of words)."""
+        out, k = {}, 0
+        for f in self.fields:
+            out[f.name] = (k, f.words)
+            k += f.words
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps({"topic": self.topic, "time_field": self.time_field, "kind": self.kind,
+                           "fields": [[f.name, f.kind, f.length, f.unit] for f in self.fields]})
+
+    @staticmethod
+    def from_json(text: str) -> "ChannelSpec":
+        d = json.loads(text)
+        return ChannelSpec(d["topic"], tuple(Field(*f) for f in d["fields"]), d["time_field"],
+                           d.get("kind", "rows"))
+
+
+TIMING_FIELDS = (Field("t_ns", "i8", unit="ns"), Field("deadline_ns", "i8", unit="ns"),
+                 Field("lateness_ns", "i8", unit="ns"), Field("exec_ns", "i8", unit="ns"),
+                 Field("io_ns", "i8", unit="ns"), Field("overrun", "i8"),
+                 Field("meas_age_ns", "i8", unit="ns"))
+CONTROLLER_FIELDS = (Field("t_s", unit="s"), Field("y", length=2), Field("xhat", length=5),
+                     Field("u"), Field("u_dot"), Field("sigma"))
+PLANT_FIELDS = (Field("t_s", unit="s"), Field("x", length=5), Field("xi_x", length=5),
+                Field("xi_y", length=2), Field("u"))
+CAN_FIELDS = (Field("t_ns", "i8", unit="ns"), Field("id", "i8"), Field("dlc", "i8"),
+              Field("dir", "i8"), Field("data", "hex8"))  # dir: 0 rx, 1 tx
+
+
+class Record:
+    """A preallocated staging row for one channel, filled by the loop before ``write``.
+
+    ``row`` is the float64 row handed to ``Ring.write``; ``rec[name]`` is a persistent
+    view of one field (int64-typed for i8 fields, length 1 for scalars): take the views
+    once at start-up, then per tick ``view[0] = value`` or ``np.copyto(view, array)``.
+    """
+
+    def __init__(self, spec: ChannelSpec):
+        self.spec = spec
+        self.row = np.zeros(spec.width, np.float64)
+        self.words = self.row.view(np.int64)
+        self._views = {}
+        for f in spec.fields:
+            k, n = spec.offsets()[f.name]
+            base = self.row if f.kind == "f8" else self.words
+            self._views[f.name] = base[k:k + n]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self._views[name]
+        except KeyError:
+            raise KeyError(f"{name!r} is not a field of {self.spec.topic}; fields are "
+                           f"{list(self._views)}") from None
+
+    def set(self, **values) -> None:
+        """Convenience (allocates; not for the hot loop): ``rec.set(t_s=0.1, y=[1, 2])``."""
+        for k, v in values.items():
+            self[k][...] = v
+
+
+def _ring_name(topic: str) -> str:
+    return f"dsmc_{os.getpid()}_{re.sub(r'[^A-Za-z0-9]', '', topic)[:16]}_{secrets.token_hex(3)}"
+
+
+class _Mapped:
+    """A segment mapped without registering it with the resource tracker (attach side)."""
+
+    def __init__(self, name: str):
+        if _posixshmem is None:  # pragma: no cover
+            raise OSError("POSIX shared memory is unavailable on this platform")
+        fd = _posixshmem.shm_open("/" + name, os.O_RDWR, mode=0o600)
+        try:
+            size = os.fstat(fd).st_size
+            self._mmap = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        self.buf = memoryview(self._mmap)
+        self.name = name
+
+    def close(self) -> None:
+        self.buf.release()
+        self._mmap.close()
+
+    def unlink(self) -> None:
+        _posixshmem.shm_unlink("/" + self.name)
+
+
+class Ring:
+    """Single-producer single-consumer ring of fixed-width rows in shared memory.
+
+    Producer: ``Ring.create(topic, fields, capacity)``, ``record()``, ``write(row)``,
+    ``mark_closed()``, ``unlink()``.  Consumer: ``Ring.attach(name)``, ``read()``.
+    """
+
+    def __init__(self, seg, spec: ChannelSpec, owner: bool):
+        self._seg = seg
+        self.name: str = seg.name.lstrip("/")
+        self.spec = spec
+        self.owner = owner
+        self._hdr = np.ndarray((_HEADER_WORDS,), np.int64, seg.buf, 0)
+        self.capacity = int(self._hdr[_H_CAPACITY])
+        self.width = int(self._hdr[_H_WIDTH])
+        self._mask = self.capacity - 1
+        self._data = np.ndarray((self.capacity, self.width), np.float64, seg.buf, _DATA_OFFSET)
+        # one persistent view per slot: indexing self._data[k] per write would allocate
+        self._slots = [self._data[k] for k in range(self.capacity)] if owner else None
+        self._head = int(self._hdr[_H_HEAD])
+        self._tail_seen = int(self._hdr[_H_TAIL])
+        self._dropped = int(self._hdr[_H_DROPPED])
+        self._closed_unlinked = False
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def create(cls, topic: str, fields: Iterable, capacity: int = 16384, *,
+               time_field: str | None = None, name: str | None = None,
+               kind: str = "rows") -> "Ring":
+        """Create the segment (the producer side).  ``capacity`` rows, rounded up to a
+        power of two; 16384 rows hold 3.3 s at 5 kHz.
+
+        :raises ValueError: if the fields or the time field are malformed.
+        """
+        spec = ChannelSpec.make(topic, fields, time_field, kind)
+        if capacity < 2:
+            raise ValueError(f"capacity {capacity}: expected >= 2 rows")
+        cap = 1 << (int(capacity) - 1).bit_length()
+        spec_bytes = spec.to_json().encode()
+        if len(spec_bytes) > _SPEC_BYTES:
+            raise ValueError(f"channel {topic!r}: declaration is {len(spec_bytes)} bytes, max {_SPEC_BYTES}")
+        size = _DATA_OFFSET + cap * spec.width * 8
+        seg = shared_memory.SharedMemory(name=name or _ring_name(topic), create=True, size=size)
+        hdr = np.ndarray((_HEADER_WORDS,), np.int64, seg.buf, 0)
+        hdr[:] = 0
+        hdr[_H_CAPACITY], hdr[_H_WIDTH] = cap, spec.width
+        hdr[_H_SPEC_LEN], hdr[_H_PID] = len(spec_bytes), os.getpid()
+        seg.buf[_HEADER_WORDS * 8:_HEADER_WORDS * 8 + len(spec_bytes)] = spec_bytes
+        hdr[_H_VERSION] = _VERSION
+        hdr[_H_MAGIC] = _MAGIC  # last: an attacher checks it
+        del hdr
+        return cls(seg, spec, owner=True)
+
+    @classmethod
+    def attach(cls, name: str) -> "Ring":
+        """Map an existing ring by segment name (consumer side, any process).
+
+        :raises FileNotFoundError: if no segment has that name.
+        :raises ValueError: if the segment is not a ring of this version.
+        """
+        seg = _Mapped(name.lstrip("/"))
+        hdr = np.ndarray((_HEADER_WORDS,), np.int64, seg.buf, 0)
+        magic, version, n = int(hdr[_H_MAGIC]), int(hdr[_H_VERSION]), int(hdr[_H_SPEC_LEN])
+        del hdr
+        if magic != _MAGIC or version != _VERSION:
+            seg.close()
+            raise ValueError(f"shared memory {name!r} is not a dsmc ring v{_VERSION}")
+        spec = ChannelSpec.from_json(bytes(seg.buf[_HEADER_WORDS * 8:_HEADER_WORDS * 8 + n]).decode())
+        return cls(seg, spec, owner=False)
+
+    def record(self) -> Record:
+        """A new preallocated staging row for this channel."""
+        return Record(self.spec)
+
+    # ---------------------------------------------------------------- producer (hot path)
+    def write(self, row: np.ndarray) -> bool:
+        """Copy one float64 row of ``width`` words into the ring and publish it.
+
+        Never blocks, allocates nothing that outlives the call: returns False and counts a
+        drop if the consumer is ``capacity`` rows behind.  The row's shape is not checked
+        here (it is checked once by ``Record``); a wrong shape raises numpy's ValueError.
+        """
+        head = self._head
+        if head - self._tail_seen >= self.capacity:
+            self._tail_seen = int(self._hdr[_H_TAIL])  # refresh only when it looks full
+            if head - self._tail_seen >= self.capacity:
+                self._dropped += 1
+                self._hdr[_H_DROPPED] = self._dropped
+                return False
+        self._slots[head & self._mask][...] = row  # Ellipsis assignment: no view object
+        head += 1
+        self._head = head
+        self._hdr[_H_HEAD] = head  # publish after the data (see module docstring)
+        return True
+
+    def mark_closed(self) -> None:
+        """Tell the consumer the producer has finished (clean exit)."""
+        self._hdr[_H_CLOSED] = 1
+
+    # ---------------------------------------------------------------- consumer
+    def read(self, max_rows: int | None = None) -> np.ndarray:
+        """All rows published since the last read (a copy), as a structured array of the
+        channel's dtype; then frees their slots for the producer."""
+        head = int(self._hdr[_H_HEAD])  # load the index before the data
+        tail = int(self._hdr[_H_TAIL])
+        n = head - tail
+        if max_rows is not None:
+            n = min(n, max_rows)
+        out = np.empty((n, self.width), np.float64)
+        if n:
+            s = tail & self._mask
+            first = min(n, self.capacity - s)
+            out[:first] = self._data[s:s + first]
+            if first < n:
+                out[first:] = self._data[:n - first]
+            self._hdr[_H_TAIL] = tail + n  # release the slots after copying them
+        return out.view(self.spec.dtype).reshape(n)
+
+    @property
+    def pending(self) -> int:
+        """Rows published but not yet read."""
+        return int(self._hdr[_H_HEAD]) - int(self._hdr[_H_TAIL])
+
+    # ---------------------------------------------------------------- counters
+    @property
+    def written(self) -> int:
+        """Rows published by the producer (drops excluded)."""
+        return int(self._hdr[_H_HEAD])
+
+    @property
+    def read_count(self) -> int:
+        return int(self._hdr[_H_TAIL])
+
+    @property
+    def dropped(self) -> int:
+        """Rows refused because the ring was full."""
+        return int(self._hdr[_H_DROPPED])
+
+    @property
+    def closed(self) -> bool:
+        return bool(self._hdr[_H_CLOSED])
+
+    @property
+    def producer_pid(self) -> int:
+        return int(self._hdr[_H_PID])
+
+    @property
+    def consumer_pid(self) -> int:
+        """pid of the process that attached as consumer, 0 before."""
+        return int(self._hdr[_H_ATTACHED])
+
+    def mark_attached(self) -> None:
+        """Consumer: announce that it is ready (``consumer_pid`` becomes this pid)."""
+        self._hdr[_H_ATTACHED] = os.getpid()
+
+    def stats(self) -> dict[str, int]:
+        return {"written": self.written, "read": self.read_count, "dropped": self.dropped,
+                "capacity": self.capacity, "closed": int(self.closed)}
+
+    # ---------------------------------------------------------------- cleanup
+    def close(self) -> None:
+        """Unmap (views into the segment are released first).  Idempotent."""
+        if self._seg is None:
+            return
+        self._slots = None
+        self._data = None
+        self._hdr = None
+        seg, self._seg = self._seg, None
+        seg.close()
+
+    def unlink(self) -> None:
+        """Unmap and remove the segment name (the owner at the end of a session; the
+        consumer may call it for a producer that died).  Ignores a segment already gone."""
+        seg = self._seg
+        self.close()
+        try:
+            if seg is not None:
+                seg.unlink()
+            else:
+                _posixshmem.shm_unlink("/" + self.name)
+        except FileNotFoundError:
+            pass
+
+    def __enter__(self) -> "Ring":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.owner:
+            self.unlink()
+        else:
+            self.close()
+
+    def __repr__(self) -> str:
+        return f"Ring({self.spec.topic!r}, name={self.name!r}, capacity={self.capacity}, width={self.width})"
+
+
+_EVENT_WORDS = EVENT_SLOT_BYTES // 8 - 2  # t_ns + length + payload words
+
+
+class EventRing(Ring):
+    """A ring of 256-byte event slots: t_ns, payload length, UTF-8 JSON payload.
+
+    ``emit`` allocates (json.dumps) and is meant for rare events, not every tick.  A
+    payload longer than the slot is cut and marked ``"truncated": true``.
+    """
+
+    @classmethod
+    def create(cls, topic: str = "/events", fields=None, capacity: int = 1024, **kw) -> "EventRing":
+        fields = (Field("t_ns", "i8", unit="ns"), Field("len", "i8"), Field("payload", "i8", _EVENT_WORDS))
+        ring = super().create(topic, fields, capacity, time_field="t_ns", kind="events", **kw)
+        ring._rec = ring.record()
+        return ring
+
+    def emit(self, t_ns: int, kind: str, text: str = "", **fields) -> bool:
+        """Publish one event; False (and a drop) if the ring is full.
+
+        :param t_ns: time stamp, ns on the session's monotonic clock.
+        :param kind: short category, e.g. "state", "fault", "note".
+        """
+        d = {"kind": kind, "text": text, **fields}
+        data = json.dumps(d, separators=(",", ":"), default=str).encode()
+        cap = _EVENT_WORDS * 8
+        if len(data) > cap:
+            d = {"kind": kind, "text": text[: cap // 2], "truncated": True}
+            data = json.dumps(d, separators=(",", ":"), default=str).encode()[:cap]
+        rec = self._rec
+        rec["t_ns"][0] = t_ns
+        rec["len"][0] = len(data)
+        payload = rec["payload"]
+        payload[:] = 0
+        payload.view(np.uint8)[: len(data)] = np.frombuffer(data, np.uint8)
+        return self.write(rec.row)
+
+    @staticmethod
+    def decode(rows: np.ndarray) -> list[dict]:
+        """Rows read from an event ring -> list of dicts with ``t_ns`` added."""
+        out = []
+        for r in rows:
+            n = int(r["len"])
+            raw = r["payload"].tobytes()[:n]
+            try:
+                d = json.loads(raw.decode("utf-8", "replace"))
+            except ValueError:
+                d = {"kind": "garbled", "text": raw.decode("utf-8", "replace")}
+            out.append({"t_ns": int(r["t_ns"]), **d})
+        return out
+
+
+def attach_any(name: str) -> Ring:
+    """Attach a ring by name, returning an ``EventRing`` for event channels."""
+    ring = Ring.attach(name)
+    if ring.spec.kind == "events":
+        ring.__class__ = EventRing
+    return ring
+
+
+def segment_exists(name: str) -> bool:
+    """True while ``/dev/shm/<name>`` exists (Linux)."""
+    return os.path.exists("/dev/shm/" + name.lstrip("/"))

@@ -1,0 +1,96 @@
+"""The unmodelled dynamics xi_x(t, x) of (27) and the output disturbance xi_y(t) of (28).
+
+Both are vectorised: `x` may be one state (5,) or a batch (B, 5); `t` a scalar or an array.
+
+(27) as printed mixes two indexings: in the Coulomb/viscous terms x2 and x4 are the state
+components y1' and y2', but in the cubic-spring terms "x1" and "x2" are the two *positions*
+(spring 2 links the masses, so its elongation is y1 - y2 = state 1 - state 3). We implement
+the physical reading:
+
+    xi_x,2 = -0.002 y1' - 0.00041 sign(y1') - 0.2^2 k1 y1^3 - 0.18^2 k2 (y1 - y2)^3
+    xi_x,4 = -0.0021 y2' - 0.00241 sign(y2') - 0.18^2 k2 (y2 - y1)^3
+
+added, as the paper does, directly to the accelerations (m/s^2).
+
+(28): xi_y = [0.012 + 0.12 sin(12 t) + psi1(t), 0.017 + 0.23 sin(22 t) + psi2(t)] metres,
+psi1 = 0.05 on [10, 10.4) s, psi2 = 0.066 from 14 s and 0.066 - 0.065 = 0.001 after 14.4 s
+(the printed H-amplitudes differ: 0.066 on, 0.065 off; kept as printed).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant_sim.parameters import PAPER_PARAMETERS, PlantParameters
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Which disturbances act, and how strongly (1.0 = the paper's)."""
+
+    xi_x_enabled: bool = True
+    xi_x_scale: float = 1.0
+    xi_y_enabled: bool = True
+    xi_y_scale: float = 1.0
+    pulses_enabled: bool = True
+    """the Heaviside pulses psi of (28)"""
+
+    @staticmethod
+    def none() -> "DisturbanceConfig":
+        return DisturbanceConfig(xi_x_enabled=False, xi_y_enabled=False)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+PAPER_DISTURBANCES = DisturbanceConfig()
+
+
+def _heaviside(t: np.ndarray | float, t_s: float) -> np.ndarray:
+    """H(t - t_s) with H(0) = 1, as the paper defines it."""
+    return (np.asarray(t) >= t_s).astype(float)
+
+
+def xi_y(t: np.ndarray | float, cfg: DisturbanceConfig = PAPER_DISTURBANCES) -> np.ndarray:
+    """Output disturbance (28) in metres; shape (2,) for scalar t, (N, 2) for an array."""
+    t_arr = np.asarray(t, dtype=float)
+    out = np.zeros(t_arr.shape + (2,))
+    if not cfg.xi_y_enabled:
+        return out
+    out[..., 0] = 0.012 + 0.12 * np.sin(12.0 * t_arr)
+    out[..., 1] = 0.017 + 0.23 * np.sin(22.0 * t_arr)
+    if cfg.pulses_enabled:
+        out[..., 0] += 0.05 * _heaviside(t_arr, 10.0) - 0.05 * _heaviside(t_arr, 10.4)
+        out[..., 1] += 0.066 * _heaviside(t_arr, 14.0) - 0.065 * _heaviside(t_arr, 14.4)
+    out *= cfg.xi_y_scale
+    return out
+
+
+class XiX:
+    """xi_x(t, x) of (27) with preallocated scratch, callable in the integrator's inner loop.
+
+    `evaluate(x, out)` writes the disturbance (same shape as x) into `out` without
+    allocating for the batch shape fixed at construction; `__call__` is the plain form.
+    """
+
+    def __init__(self, p: PlantParameters = PAPER_PARAMETERS,
+                 cfg: DisturbanceConfig = PAPER_DISTURBANCES) -> None:
+        s = cfg.xi_x_scale if cfg.xi_x_enabled else 0.0
+        self.enabled = cfg.xi_x_enabled and s != 0.0
+        self.s = s
+        self.c_spring1 = 0.2**2 * p.k1
+        self.c_spring2 = 0.18**2 * p.k2
+
+    def __call__(self, t: float | np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Plain (allocating) form; x of shape (5,) or (B, 5); returns m/s^2 on rows 2, 4."""
+        x = np.asarray(x, dtype=float)
+        out = np.zeros_like(x)
+        if not self.enabled:
+            return out
+        y1, v1, y2, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        d = y1 - y2
+        spring2 = self.c_spring2 * d**3
+        out[..., 1] = self.s * (-0.002 * v1 - 0.00041 * np.sign(v1) - self.c_spring1 * y1**3 - spring2)
+        out[..., 3] = self.s * (-0.0021 * v2 - 0.00241 * np.sign(v2) + spring2)
+        return out

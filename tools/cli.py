@@ -1,0 +1,50 @@
+"""The `dsmc` console script: one front door, a subcommand per tool.
+
+Each subcommand lives in its own module exposing `register(subparsers)`; modules are
+imported only when their subcommand runs, so `dsmc hil` never imports cvxpy or matplotlib
+before it needs them.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUBCOMMANDS = {
+    "study": ("tools.study", "offline comparative study of the four methods (Section 5, Table 3)"),
+    "gains": ("tools.gains_cmd", "synthesise gains (AEM LMIs, Algorithm 1, baselines) into a gain file"),
+    "hil": ("tools.hil", "run a hardware-in-the-loop session: drive + controller processes on a CAN bus"),
+    "report": ("tools.report", "figures and tables from MCAP session logs"),
+    "bench": ("tools.bench", "benchmarks: print a table and save JSON"),
+    "gcs": ("tools.gcs", "ground station over MAVLink"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    ap = argparse.ArgumentParser(prog="dsmc", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_mod, help_text) in SUBCOMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    if not argv or argv[0] in ("-h", "--help"):
+        ap.print_help()
+        return 0 if argv else 2
+    name = argv[0]
+    if name not in SUBCOMMANDS:
+        ap.error(f"unknown command {name!r}; valid: {', '.join(SUBCOMMANDS)}")
+    module_name, help_text = SUBCOMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name == module_name:
+            print(f"dsmc {name}: not available in this build", file=sys.stderr)
+            return 2
+        raise
+    parser = argparse.ArgumentParser(prog=f"dsmc {name}", description=help_text)
+    module.register(parser)
+    args = parser.parse_args(argv[1:])
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
