@@ -101,6 +101,13 @@ class SampledKernel:
         self._x_r_per_m = gf.x_r_per_m.copy()
         self._C = gf.C.copy()
         self.reference_m = 0.0
+        # the state shift of one metre of set-point: x_r in the controller's coordinates, u_r
+        T = self._T_xhat[:, : nz - 1]
+        self._shift_per_m = np.append(np.linalg.lstsq(T, self._x_r_per_m, rcond=None)[0], gf.u_r_per_m)
+        self._y_r_per_m = self._C @ self._x_r_per_m
+        self._shift = np.zeros(nz)
+        self._zeta_tmp = np.zeros(nz)
+        self._dr = np.zeros(1)
 
     # -- state handling (not on the hot path) -------------------------------------------------
     def reset(self, xhat0: np.ndarray | None = None, u0_v: float = 0.0) -> None:
@@ -115,17 +122,21 @@ class SampledKernel:
         self.u[0] = u0_v
 
     def set_reference(self, r_m: float) -> None:
-        """Move the second mass's set-point to r metres; the state is shifted, not reset."""
+        """Move the second mass's set-point to r metres; the state is shifted, not reset.
+
+        Allocation-free, so a ramp may call it every tick.
+        """
         dr = float(r_m) - self.reference_m
         if dr == 0.0:
             return
-        T = self._T_xhat[:, : self.n_zeta - 1]
-        dx = self._x_r_per_m * dr
+        self._dr[0] = dr
         zeta = self.zeta
-        zeta[: self.n_zeta - 1] -= np.linalg.lstsq(T, dx, rcond=None)[0]
-        zeta[-1] -= self.gain_file.u_r_per_m * dr
+        np.multiply(self._shift_per_m, self._dr, out=self._shift)
+        np.subtract(zeta, self._shift, out=self._zeta_tmp)
+        np.copyto(zeta, self._zeta_tmp)
         self.reference_m = float(r_m)
-        self._y_r[:] = self._C @ (self._x_r_per_m * self.reference_m)
+        self._dr[0] = self.reference_m
+        np.multiply(self._y_r_per_m, self._dr, out=self._y_r)
         self._u_r = self.gain_file.u_r_per_m * self.reference_m
 
     @property

@@ -1,0 +1,187 @@
+"""`dsmc bench`: the project's speed and timing targets, measured. Prints a table, saves JSON.
+
+Benchmarks, not tests: absolute numbers depend on the machine and its load, so they are
+printed and recorded (out/bench/bench.json) and the README quotes them with the command.
+Suites: kernel (step cost, allocations), plant (RK4 step), study (the whole four-method study
+at 1 kHz / 10 kHz, target < 20 s), codec, link (udp_multicast), log (ring + MCAP logger),
+gains (LMI synthesis), hil (1 kHz real-time session against the same-run spin baseline, and
+the highest rate with < 1 % overruns).
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import itertools
+import json
+import platform
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+SUITES = ("kernel", "plant", "study", "codec", "link", "log", "gains", "hil")
+
+
+def _stats_ns(a) -> dict:
+    a = np.asarray(a, float)
+    return {"median_ns": float(np.median(a)), "p99_ns": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def bench_kernel() -> dict:
+    from firmware_py.gainfile import load_gain_file
+    from firmware_py.kernels import make_kernel
+    from tools.study import METHODS, default_gains_dir
+
+    res = {}
+    y = np.array([0.1, 0.2])
+    for m in METHODS:
+        gf = load_gain_file(default_gains_dir() / f"paper-{m}-1000hz.json")
+        for law in (("sign", "projected") if m in ("aem-dsmc", "lqr-smo") else ("sign",)):
+            k = make_kernel(gf, switching=law)
+            step = k.step
+            for _ in range(1000):
+                step(y)
+            n = 20000
+            reps = []
+            for _ in range(5):
+                t0 = time.perf_counter_ns()
+                for _ in itertools.repeat(None, n):
+                    step(y)
+                reps.append((time.perf_counter_ns() - t0) / n)
+            gc.disable()
+            tracemalloc.start()
+            for _ in itertools.repeat(None, 10):
+                step(y)
+            tracemalloc.reset_peak()
+            a = tracemalloc.get_traced_memory()[0]
+            for _ in itertools.repeat(None, 10000):
+                step(y)
+            cur, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+            gc.enable()
+            res[f"{m}/{law}"] = {"step_ns_median_of_5": float(np.median(reps)), "step_ns_min": float(min(reps)),
+                                 "alloc_bytes_10k_steps": {"current": cur - a, "peak": peak - a}}
+    M = np.random.rand(6, 9)
+    w = np.random.rand(9)
+    out = np.zeros(6)
+    t0 = time.perf_counter_ns()
+    for _ in itertools.repeat(None, 100000):
+        np.dot(M, w, out=out)
+    res["bare_6x9_matvec_ns"] = (time.perf_counter_ns() - t0) / 100000
+    return res
+
+
+def bench_plant() -> dict:
+    from plant_sim.integrator import BatchRK4
+
+    res = {}
+    for batch in (1, 4):
+        rk = BatchRK4(h_s=1e-3, substeps=10, batch=batch)
+        x = np.tile([0.4, 0.05, 0.2, -0.07, 0.0], (batch, 1))
+        u = np.zeros(batch)
+        rk.advance(x, u)
+        t0 = time.perf_counter_ns()
+        for _ in range(2000):
+            rk.advance(x, u)
+        res[f"rk4_substep_ns_batch{batch}"] = (time.perf_counter_ns() - t0) / 20000
+    return res
+
+
+def bench_study(out: Path) -> dict:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "study", "--out", str(out / "study"), "--quiet",
+                        "--no-figures"], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    doc = json.loads((out / "study" / "study.json").read_text()) if r.returncode == 0 else {}
+    return {"simulation_s": doc.get("elapsed_s"), "wall_s_incl_startup": wall, "target_s": 20.0,
+            "returncode": r.returncode}
+
+
+def bench_codec() -> dict:
+    from firmware_py import protocol
+
+    return protocol.bench()
+
+
+def bench_link() -> dict:
+    from firmware_py import link_bench
+
+    return link_bench.run(n=2000)
+
+
+def bench_log(out: Path) -> dict:
+    from firmware_py import mcaplog
+
+    return mcaplog.bench(n_writes=100_000, n_log=50_000, out_dir=str(out), verbose=False)
+
+
+def bench_gains(out: Path) -> dict:
+    try:
+        from tools.gains_bench import run_benchmark
+    except ImportError as exc:
+        return {"skipped": f"gains benchmark not available: {exc}"}
+    return run_benchmark(out / "gains")
+
+
+def bench_hil(out: Path, duration_s: float = 10.0) -> dict:
+    res = {}
+    for rate in (1000, 2000, 5000):
+        d = out / f"hil_{rate}hz"
+        gains = d / f"aem-dsmc-{rate}hz.json"
+        d.mkdir(parents=True, exist_ok=True)
+        if rate == 1000:
+            gains = Path(__file__).resolve().parent.parent / "gains" / "paper-aem-dsmc-1000hz.json"
+        else:
+            from gains.gainfile import write_gain_file
+            from gains.paper import paper_gain_files
+
+            write_gain_file(paper_gain_files(rate)["aem-dsmc"], gains)
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--gains", str(gains), "--duration",
+                            f"{duration_s:g}", "--out", str(d), "--no-offline"], capture_output=True, text=True)
+        rep = json.loads((d / "report.json").read_text()) if (d / "report.json").exists() else {}
+        t = rep.get("timing", {})
+        res[f"{rate}hz"] = {"returncode": r.returncode, "ticks": t.get("ticks"), "overruns": t.get("overruns"),
+                           "overrun_pct": (100.0 * t["overruns"] / t["ticks"]) if t.get("ticks") else None,
+                           "lateness_us": t.get("lateness_us"), "exec_us": t.get("exec_us"),
+                           "rtt_us": rep.get("link", {}).get("rtt_us"),
+                           "spin_baseline_lateness_us": (rep.get("nodes", {}).get("controller", {}) or {}).get("spin_baseline_lateness_us"),
+                           "records_dropped": rep.get("records_dropped")}
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    suites = SUITES if args.only == "all" else tuple(s.strip() for s in args.only.split(","))
+    bad = [s for s in suites if s not in SUITES]
+    if bad:
+        print(f"dsmc bench: unknown suite {', '.join(bad)}; valid: {', '.join(SUITES)}")
+        return 2
+    results: dict = {"machine": {"python": sys.version.split()[0], "platform": platform.platform(),
+                                 "numpy": np.__version__}, "created_unix_s": time.time()}
+    fns = {"kernel": bench_kernel, "plant": bench_plant, "study": lambda: bench_study(out),
+           "codec": bench_codec, "link": bench_link, "log": lambda: bench_log(out),
+           "gains": lambda: bench_gains(out), "hil": lambda: bench_hil(out, args.hil_duration)}
+    for s in suites:
+        print(f"== {s}", flush=True)
+        t0 = time.perf_counter()
+        try:
+            results[s] = fns[s]()
+        except Exception as exc:  # a failed suite is recorded, the others still run
+            results[s] = {"error": f"{type(exc).__name__}: {exc}"}
+        results[s + "_wall_s"] = time.perf_counter() - t0
+        print(json.dumps(results[s], indent=1, default=str)[:4000])
+    path = out / "bench.json"
+    path.write_text(json.dumps(results, indent=1, default=str))
+    print(f"wrote {path}")
+    return 0
+
+
+def register(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--only", default="all", help=f"comma-separated suites: {', '.join(SUITES)} (default all)")
+    ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
+    ap.add_argument("--hil-duration", type=float, default=10.0, help="seconds per HIL timing session (default 10)")
+    ap.set_defaults(func=run)

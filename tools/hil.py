@@ -1,0 +1,264 @@
+"""`dsmc hil`: one hardware-in-the-loop session, two OS processes on one CAN bus.
+
+Starts the drive node (`python -m plant_sim`) and the controller node (`python -m firmware_py`)
+as separate processes on a bus of their own, waits for both heartbeats, lets the controller run
+its scenario, stops both cleanly (SIGTERM, then SIGKILL only if a node does not answer),
+collects their MCAP logs and summaries and writes report.json, report.md and the figures.
+The contract between the nodes is docs/hil.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HEARTBEAT_TIMEOUT_S = 20.0
+
+
+def default_gain_file() -> Path:
+    return Path(__file__).resolve().parent.parent / "gains" / "paper-aem-dsmc-1000hz.json"
+
+
+def resolve_bus(spec: str) -> str:
+    """`auto`: SocketCAN vcan0 where it exists, else a udp_multicast group/port of this session's own."""
+    from firmware_py.link import allocate_session_bus, parse_bus_spec
+
+    if spec == "auto":
+        bs = parse_bus_spec("auto")
+        return "socketcan:vcan0" if bs.interface == "socketcan" else allocate_session_bus()
+    parse_bus_spec(spec)          # raises ValueError naming what is wrong
+    return spec
+
+
+def _tail(path: Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return "(no output)"
+
+
+class Session:
+    """The two node processes of one session and how to stop them."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+
+    def start(self, name: str, argv: list[str]) -> None:
+        log = self.out / f"{name}.log"
+        self.logs[name] = log
+        fh = open(log, "w")
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        self.procs[name] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                                            start_new_session=True)
+        fh.close()
+
+    def alive(self, name: str) -> bool:
+        return self.procs[name].poll() is None
+
+    def stop(self, name: str, grace_s: float = 5.0) -> int | None:
+        p = self.procs.get(name)
+        if p is None:
+            return None
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        return p.returncode
+
+    def stop_all(self) -> dict[str, int | None]:
+        return {n: self.stop(n) for n in list(self.procs)}
+
+
+def wait_for_heartbeats(bus: str, session: Session, timeout_s: float) -> dict[str, float]:
+    """Listen on the bus (transmitting nothing) until both nodes' heartbeats are heard."""
+    from firmware_py.link import open_link
+    from firmware_py.protocol import CONTROLLER_HEARTBEAT, DRIVE_HEARTBEAT
+
+    seen: dict[str, float] = {}
+    t0 = time.monotonic()
+    with open_link(bus, node_id=3, own_ids=set()) as link:
+        while time.monotonic() - t0 < timeout_s and len(seen) < 2:
+            for name in ("drive", "controller"):
+                if not session.alive(name):
+                    raise RuntimeError(f"the {name} node exited before its heartbeat "
+                                       f"(code {session.procs[name].returncode}):\n{_tail(session.logs[name])}")
+            d = link.recv(0.05)
+            if d is None:
+                continue
+            if d.frame is DRIVE_HEARTBEAT and "drive" not in seen:
+                seen["drive"] = time.monotonic() - t0
+            elif d.frame is CONTROLLER_HEARTBEAT and "controller" not in seen:
+                seen["controller"] = time.monotonic() - t0
+    if len(seen) < 2:
+        missing = {"drive", "controller"} - set(seen)
+        raise RuntimeError(f"no heartbeat from {', '.join(sorted(missing))} within {timeout_s:g} s on {bus}")
+    return seen
+
+
+def offline_reference(gain_path: str, duration_s: float, switching: str, substeps: int) -> dict:
+    """The offline study's metrics for the same gain file and settings (the 5 % target)."""
+    from firmware_py.gainfile import load_gain_file
+    from tools.metrics import control_metrics
+    from tools.offline import simulate_sampled
+
+    gf = load_gain_file(gain_path)
+    tr = simulate_sampled([gf], duration_s=duration_s, substeps=substeps, switching=switching)[0]
+    m = control_metrics(tr.t_s, tr.x, tr.xhat, tr.u_v, tr.sigma, tr.switch_width)
+    return {k: v for k, v in m.items() if k != "regulation"}
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        bus = resolve_bus(args.bus)
+    except ValueError as exc:
+        print(f"dsmc hil: --bus: {exc}")
+        return 2
+    gains = str(Path(args.gains).resolve())
+    from firmware_py.gainfile import GainFileError, load_gain_file
+
+    try:
+        gf = load_gain_file(gains)
+    except GainFileError as exc:
+        print(f"dsmc hil: {exc}")
+        return 2
+    rate = args.rate or gf.rate_hz
+    py = sys.executable
+    drive_argv = [py, "-m", "plant_sim", "--bus", bus, "--mode", args.mode, "--rate", f"{rate:g}",
+                  "--substeps", str(args.substeps), "--log", str(out / "drive.mcap"),
+                  "--summary", str(out / "drive.json"), "--u-limit", f"{gf.u_max_v:g}",
+                  "--max-seconds", f"{args.duration * 20 + 120:g}"]
+    if args.no_xi_x:
+        drive_argv.append("--no-xi-x")
+    if args.no_xi_y:
+        drive_argv.append("--no-xi-y")
+    if args.x0:
+        drive_argv += ["--x0", args.x0]
+    ctrl_argv = [py, "-m", "firmware_py", "--bus", bus, "--gains", gains, "--rate", f"{rate:g}",
+                 "--mode", args.mode, "--duration", f"{args.duration:g}", "--switching", args.switching,
+                 "--log", str(out / "controller.mcap"), "--summary", str(out / "controller.json")]
+    if args.phase_us is not None:
+        ctrl_argv += ["--phase-us", f"{args.phase_us:g}"]
+    if args.scenario:
+        ctrl_argv += ["--scenario", args.scenario]
+    if args.setpoint:
+        ctrl_argv += ["--setpoint", args.setpoint]
+    if args.rt:
+        ctrl_argv += ["--rt", args.rt]
+    session = Session(out)
+    stopped_by_user = {"flag": False}
+
+    def on_signal(signum, _frame):
+        stopped_by_user["flag"] = True
+        raise KeyboardInterrupt
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    result: dict = {"bus": bus, "mode": args.mode, "rate_hz": rate, "gains": gains, "duration_s": args.duration}
+    print(f"dsmc hil: {args.mode} session at {rate:g} Hz on {bus}, gains {Path(gains).name}, {args.duration:g} s")
+    t_start = time.monotonic()
+    exit_code = 0
+    try:
+        session.start("drive", drive_argv)
+        session.start("controller", ctrl_argv)
+        result["heartbeat_s"] = wait_for_heartbeats(bus, session, HEARTBEAT_TIMEOUT_S)
+        limit = args.duration * 20 + 60 if args.mode == "lockstep" else args.duration + 30
+        try:
+            session.procs["controller"].wait(limit)
+        except subprocess.TimeoutExpired:
+            print(f"dsmc hil: the controller did not finish within {limit:g} s; stopping the session")
+            exit_code = 1
+        try:
+            session.procs["drive"].wait(5.0)
+        except subprocess.TimeoutExpired:
+            pass
+    except KeyboardInterrupt:
+        print("dsmc hil: interrupted; stopping both nodes")
+        exit_code = 130
+    except RuntimeError as exc:
+        print(f"dsmc hil: {exc}")
+        exit_code = 1
+    finally:
+        codes = session.stop_all()
+        for s, h in old.items():
+            signal.signal(s, h)
+    result["exit_codes"] = codes
+    result["wall_s"] = time.monotonic() - t_start
+    for name, code in codes.items():
+        if code not in (0, None) and exit_code == 0:
+            print(f"dsmc hil: the {name} node exited with code {code}:\n{_tail(session.logs[name])}")
+            exit_code = 1
+    summaries = {}
+    for name in ("controller", "drive"):
+        p = out / f"{name}.json"
+        if p.exists():
+            try:
+                summaries[name] = json.loads(p.read_text())
+            except ValueError:
+                summaries[name] = {"error": f"{p} is not valid JSON"}
+    logs = [str(out / f"{n}.mcap") for n in ("controller", "drive") if (out / f"{n}.mcap").exists()]
+    if not logs:
+        print("dsmc hil: no logs were written")
+        return exit_code or 1
+    offline = None
+    if not args.no_offline and exit_code == 0:
+        offline = offline_reference(gains, args.duration, args.switching, args.substeps)
+    from tools.report import build_report
+
+    rep = build_report(logs, out, summaries=summaries, offline=offline, extra={"session_run": result})
+    _print_summary(rep)
+    print(f"dsmc hil: report in {out / 'report.md'}")
+    return exit_code
+
+
+def _fmt(d: dict | None, keys) -> str:
+    if not d:
+        return "-"
+    return " ".join(f"{k}={d[k]:.1f}" if isinstance(d.get(k), (int, float)) else f"{k}=-" for k in keys)
+
+
+def _print_summary(rep: dict) -> None:
+    t, lk, c = rep.get("timing", {}), rep.get("link", {}), rep.get("control", {})
+    print(f"  ticks {t.get('ticks')}  overruns {t.get('overruns')}  records dropped {rep.get('records_dropped')}")
+    print(f"  lateness us: {_fmt(t.get('lateness_us'), ('p50', 'p99', 'p999', 'max'))}")
+    print(f"  tick exec us: {_fmt(t.get('exec_us'), ('p50', 'p99', 'max'))}")
+    print(f"  round trip us: {_fmt(lk.get('rtt_us'), ('p50', 'p99', 'max'))}  frames lost {lk.get('frames_lost')}"
+          f"  bus load {lk.get('bus_load_pct', '-')}%")
+    if c:
+        print(f"  control: ISE {c['ISE']:.4g} IAE {c['IAE']:.4g} ITAE {c['ITAE']:.4g} ITSE {c['ITSE']:.4g}"
+              f" energy {c['energy']:.4g} V^2 s")
+    if rep.get("offline_ratio"):
+        print("  HIL/offline: " + " ".join(f"{k} {v:.3f}" for k, v in rep["offline_ratio"].items() if v is not None))
+
+
+def register(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--bus", default="auto",
+                    help="socketcan:CHANNEL, udp_multicast[:GROUP[:PORT]], virtual:NAME or auto "
+                         "(vcan0 if present, else a udp_multicast group of this session's own)")
+    ap.add_argument("--gains", default=str(default_gain_file()), help="gain file (default: the paper's aem-dsmc at 1 kHz)")
+    ap.add_argument("--rate", type=float, default=None, help="control rate, Hz (default: the gain file's)")
+    ap.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    ap.add_argument("--duration", type=float, default=10.0, help="session length, s of plant time (default 10)")
+    ap.add_argument("--switching", choices=("sign", "projected"), default="sign")
+    ap.add_argument("--substeps", type=int, default=10, help="plant RK4 steps per control period (default 10)")
+    ap.add_argument("--phase-us", type=float, default=None, help="controller: SYNC-to-compute phase, us")
+    ap.add_argument("--scenario", default=None, help="set-point scenario file (JSON)")
+    ap.add_argument("--setpoint", default=None, help="set-point profile, e.g. '0:0,2:0.1' (see firmware_py.scenario)")
+    ap.add_argument("--x0", default=None, help="initial plant state a,b,c,d,e (default: 5.6)")
+    ap.add_argument("--no-xi-x", action="store_true", help="switch the unmodelled dynamics (27) off")
+    ap.add_argument("--no-xi-y", action="store_true", help="switch the output disturbance (28) off")
+    ap.add_argument("--rt", choices=("auto", "off"), default=None, help="controller real-time measures")
+    ap.add_argument("--no-offline", action="store_true", help="skip the offline comparison run")
+    ap.add_argument("--out", default="out/hil", help="output folder (default out/hil)")
+    ap.set_defaults(func=run)

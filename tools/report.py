@@ -1,0 +1,256 @@
+"""`dsmc report`: figures and tables of a HIL session, rebuilt from its MCAP logs.
+
+The controller's file carries /timing and /controller, the drive's /plant/truth and
+/drive/link; which is which is read from the channels, not the file names. Every number in
+report.json is computed from the logged per-tick records, so a report can be rebuilt from a
+session's logs alone (even truncated ones: `read_mcap` returns what is readable).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_py.mcaplog import read_mcap
+from tools.metrics import control_metrics
+
+
+def _pct(a: np.ndarray, qs=(50, 99, 99.9), scale: float = 1e-3) -> dict[str, float | None]:
+    a = np.asarray(a, float)
+    keys = {50: "p50", 99: "p99", 99.9: "p999"}
+    if a.size == 0:
+        return {**{keys[q]: None for q in qs}, "max": None}
+    out = {keys[q]: float(np.percentile(a, q) * scale) for q in qs}
+    out["max"] = float(a.max() * scale)
+    return out
+
+
+def classify(paths: list[str]) -> dict[str, Any]:
+    """Read the logs and sort them into controller / drive by their channels."""
+    found: dict[str, Any] = {}
+    for p in paths:
+        log = read_mcap(p)
+        if "/timing" in log or "/controller" in log:
+            found["controller"] = (p, log)
+        elif "/plant/truth" in log:
+            found["drive"] = (p, log)
+        else:
+            found.setdefault("other", []).append((p, log))
+    return found
+
+
+def timing_section(log, rate_hz: float | None) -> dict:
+    t = log.get("/timing")
+    if t is None or len(t) == 0:
+        return {"ticks": 0}
+    late = t["lateness_ns"].astype(float)
+    exe = t["exec_ns"].astype(float)
+    io = t["io_ns"].astype(float)
+    age = t["meas_age_ns"].astype(float)
+    sec = {"rate_hz": rate_hz, "ticks": int(len(t)), "overruns": int(np.sum(t["overrun"] > 0)),
+           "lateness_us": _pct(late), "exec_us": {k: v for k, v in _pct(exe).items() if k != "p999"},
+           "io_us": {k: v for k, v in _pct(io).items() if k != "p999"},
+           "meas_age_us": {k: v for k, v in _pct(age[age >= 0]).items() if k != "p999"}}
+    if len(t) > 1:
+        span_s = (int(t["deadline_ns"][-1]) - int(t["deadline_ns"][0])) * 1e-9
+        sec["span_s"] = span_s
+        if rate_hz:
+            expected = int(round(span_s * rate_hz)) + 1
+            sec["missed_deadlines"] = max(0, expected - int(len(t)))
+    return sec
+
+
+def link_section(drive_log, drive_summary: dict | None, ctrl_summary: dict | None) -> dict:
+    out: dict[str, Any] = {}
+    lk = drive_log.get("/drive/link") if drive_log is not None else None
+    if lk is not None and len(lk) and "rtt_ns" in lk.dtype.names:
+        rtt = lk["rtt_ns"].astype(float)
+        rtt = rtt[rtt > 0]
+        out["rtt_us"] = {k: v for k, v in _pct(rtt).items()}
+        if "saturated" in lk.dtype.names:
+            out["saturated_cycles"] = int(np.sum(lk["saturated"] > 0))
+    lost = 0
+    for s in (drive_summary or {}, ctrl_summary or {}):
+        stats = s.get("link", {}) if isinstance(s.get("link"), dict) else {}
+        lost += int(stats.get("counter_jumps", 0) or 0)
+    out["frames_lost"] = lost
+    if drive_summary:
+        for key in ("bus_load_pct", "bitrate", "frames_by_name"):
+            if key in drive_summary:
+                out[key] = drive_summary[key]
+    return out
+
+
+def control_section(ctrl_log, drive_log, x_ref_per_m=None) -> dict:
+    """The offline study's metrics from the logs: truth x and applied u from the drive,
+    x_hat and sigma from the controller, matched sample by sample on the plant's time."""
+    truth = drive_log.get("/plant/truth") if drive_log is not None else None
+    ctrl = ctrl_log.get("/controller") if ctrl_log is not None else None
+    if truth is None or ctrl is None or len(truth) < 2 or len(ctrl) < 2:
+        return {}
+    n = min(len(truth), len(ctrl))
+    t = truth["t_s"][:n] - truth["t_s"][0]
+    x = truth["x"][:n]
+    xhat = ctrl["xhat"][:n]
+    u = truth["u"][:n]
+    sigma = ctrl["sigma"][:n].reshape(n, -1)
+    m = control_metrics(t, x, xhat, u, sigma)
+    m["samples"] = int(n)
+    return m
+
+
+def figures(out: Path, ctrl_log, drive_log) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    t = ctrl_log.get("/timing") if ctrl_log is not None else None
+    if t is not None and len(t):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        late_us = t["lateness_ns"] * 1e-3
+        ax.hist(late_us, bins=200, log=True)
+        ax.set_xlabel("wake-up lateness, us")
+        ax.set_ylabel("ticks")
+        ax.set_title("controller wake-up lateness")
+        fig.tight_layout()
+        p = out / "lateness_hist.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(str(p))
+        fig, ax = plt.subplots(figsize=(9, 4))
+        tt = (t["deadline_ns"] - t["deadline_ns"][0]) * 1e-9
+        ax.plot(tt, t["exec_ns"] * 1e-3, lw=0.4, label="tick execution")
+        ax.plot(tt, t["io_ns"] * 1e-3, lw=0.4, label="I/O")
+        ov = t["overrun"] > 0
+        if ov.any():
+            ax.plot(tt[ov], t["exec_ns"][ov] * 1e-3, "rx", ms=4, label="overrun")
+        ax.set_xlabel("t, s")
+        ax.set_ylabel("us")
+        ax.set_yscale("log")
+        ax.legend(fontsize=8)
+        ax.set_title("execution time per tick")
+        fig.tight_layout()
+        p = out / "exec_time.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(str(p))
+    truth = drive_log.get("/plant/truth") if drive_log is not None else None
+    ctrl = ctrl_log.get("/controller") if ctrl_log is not None else None
+    if truth is not None and ctrl is not None and len(truth) and len(ctrl):
+        fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+        tt = truth["t_s"] - truth["t_s"][0]
+        tc = ctrl["t_s"] - ctrl["t_s"][0]
+        for i, (ax, name) in enumerate(zip(axes[:2], ("y1", "y2"))):
+            col = 2 * i
+            ax.plot(tt, truth["x"][:, col], "k", lw=1, label=f"{name} truth")
+            ax.plot(tc, ctrl["xhat"][:, col], lw=0.7, label=f"{name} estimate")
+            ax.plot(tc, ctrl["y"][:, i], lw=0.4, alpha=0.6, label=f"{name} measured")
+            ax.set_ylabel("m")
+            ax.legend(fontsize=7, ncol=3)
+            ax.grid(alpha=0.3)
+        axes[2].plot(tt, truth["u"], lw=0.5, label="applied voltage")
+        axes[2].set_ylabel("V")
+        axes[2].set_xlabel("t, s")
+        axes[2].legend(fontsize=7)
+        axes[2].grid(alpha=0.3)
+        fig.tight_layout()
+        p = out / "signals.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(str(p))
+    return paths
+
+
+def _md_table(d: dict, title: str) -> list[str]:
+    lines = [f"## {title}", "", "| key | value |", "|---|---|"]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            v = ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
+        elif isinstance(v, float):
+            v = f"{v:.6g}"
+        lines.append(f"| {k} | {v} |")
+    return lines + [""]
+
+
+def build_report(paths: list[str], out: Path, *, summaries: dict | None = None, offline: dict | None = None,
+                 extra: dict | None = None) -> dict:
+    """Read the logs, write out/report.json, out/report.md and the PNG figures; return the report."""
+    out.mkdir(parents=True, exist_ok=True)
+    found = classify(paths)
+    ctrl_log = found.get("controller", (None, None))[1]
+    drive_log = found.get("drive", (None, None))[1]
+    summaries = summaries or {}
+    meta = dict(ctrl_log.metadata.get("session", {})) if ctrl_log is not None else {}
+    rate = None
+    for key in ("rate_hz", "rate"):
+        if key in meta:
+            try:
+                rate = float(meta[key])
+            except ValueError:
+                pass
+    rep: dict[str, Any] = {
+        "logs": {k: v[0] for k, v in found.items() if k in ("controller", "drive")},
+        "truncated": {k: bool(v[1].truncated) for k, v in found.items() if k in ("controller", "drive")},
+        "session": meta,
+        "timing": timing_section(ctrl_log, rate) if ctrl_log is not None else {"ticks": 0},
+        "link": link_section(drive_log, summaries.get("drive"), summaries.get("controller")),
+        "control": control_section(ctrl_log, drive_log),
+    }
+    rg = summaries.get("controller", {}).get("rt_granted") if summaries.get("controller") else None
+    if rg is None and "rt_granted" in meta:
+        try:
+            rg = json.loads(meta["rt_granted"])
+        except (TypeError, ValueError):
+            rg = meta["rt_granted"]
+    rep["rt_granted"] = rg
+    stats = {}
+    for k, v in found.items():
+        if k in ("controller", "drive"):
+            stats[k] = v[1].stats
+    rep["log_stats"] = stats
+    rep["records_dropped"] = int(sum(int(s.get("dropped", 0)) for node in stats.values() for s in node.values()
+                                     if isinstance(s, dict)))
+    if offline:
+        rep["offline"] = offline
+        cm = rep["control"]
+        rep["offline_ratio"] = {k: (cm[k] / offline[k] if offline.get(k) else None)
+                                for k in ("ISE", "IAE", "ITAE", "ITSE", "energy") if k in cm and k in offline}
+    if extra:
+        rep.update(extra)
+    rep["nodes"] = summaries
+    rep["figures"] = figures(out, ctrl_log, drive_log)
+    (out / "report.json").write_text(json.dumps(rep, indent=1, default=str))
+    md = ["# HIL session report", ""]
+    md += _md_table({k: v for k, v in rep["timing"].items()}, "Timing (controller node)")
+    md += _md_table(rep["link"] if rep["link"] else {"-": "no drive log"}, "Link")
+    cm = {k: v for k, v in rep["control"].items() if k != "regulation"}
+    md += _md_table(cm if cm else {"-": "no signals"}, "Control metrics (from the logs)")
+    if "offline_ratio" in rep:
+        md += _md_table(rep["offline_ratio"], "HIL / offline study, same gain file")
+    md += _md_table({"rt_granted": json.dumps(rep["rt_granted"]), "records_dropped": rep["records_dropped"],
+                     "truncated": json.dumps(rep["truncated"])}, "Session")
+    md += ["## Figures", ""] + [f"![{Path(p).stem}]({Path(p).name})" for p in rep["figures"]] + [""]
+    (out / "report.md").write_text("\n".join(md))
+    return rep
+
+
+def run(args: argparse.Namespace) -> int:
+    missing = [p for p in args.logs if not Path(p).exists()]
+    if missing:
+        print(f"dsmc report: no such file: {', '.join(missing)}")
+        return 2
+    out = Path(args.out) if args.out else Path(args.logs[0]).parent
+    rep = build_report(args.logs, out)
+    print((out / "report.md").read_text())
+    return 0 if rep["timing"].get("ticks", 0) or rep["control"] else 1
+
+
+def register(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("logs", nargs="+", help="MCAP files of one session (controller and/or drive)")
+    ap.add_argument("--out", default=None, help="output folder (default: the first log's folder)")
+    ap.set_defaults(func=run)
