@@ -73,10 +73,11 @@ def _matrix(path: str, doc: dict, dotted: str, shape: tuple[int | None, int | No
     widths = {len(r) for r in node}
     if len(widths) != 1:
         raise _fail(path, dotted, f"rows have different lengths {sorted(widths)}")
-    try:
-        arr = np.array(node, dtype=float)
-    except (TypeError, ValueError):
-        raise _fail(path, dotted, "entries must be numbers") from None
+    for i, row in enumerate(node):
+        for j, v in enumerate(row):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise _fail(path, dotted, f"entries must be numbers; entry ({i}, {j}) is {v!r}")
+    arr = np.array(node, dtype=float)
     if not np.all(np.isfinite(arr)):
         bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise _fail(path, dotted, f"entry {bad} is not finite ({arr[bad]})")

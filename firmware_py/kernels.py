@@ -107,7 +107,11 @@ class SampledKernel:
         self._y_r_per_m = self._C @ self._x_r_per_m
         self._shift = np.zeros(nz)
         self._zeta_tmp = np.zeros(nz)
-        self._dr = np.zeros(1)
+        self._dr_z = np.zeros(nz)
+        self._r_y = np.zeros(p)
+        self._r_x = np.zeros(len(self._x_r_per_m))
+        self._x_r = np.zeros(len(self._x_r_per_m))
+        self._xhat_dev = np.zeros(d.T_xhat.shape[0])
 
     # -- state handling (not on the hot path) -------------------------------------------------
     def reset(self, xhat0: np.ndarray | None = None, u0_v: float = 0.0) -> None:
@@ -129,14 +133,18 @@ class SampledKernel:
         dr = float(r_m) - self.reference_m
         if dr == 0.0:
             return
-        self._dr[0] = dr
+        # same-shape operands only: a broadcast (6,) * (1,) leaves numpy's fast path and
+        # allocates an iterator
+        self._dr_z.fill(dr)
         zeta = self.zeta
-        np.multiply(self._shift_per_m, self._dr, out=self._shift)
+        np.multiply(self._shift_per_m, self._dr_z, out=self._shift)
         np.subtract(zeta, self._shift, out=self._zeta_tmp)
         np.copyto(zeta, self._zeta_tmp)
         self.reference_m = float(r_m)
-        self._dr[0] = self.reference_m
-        np.multiply(self._y_r_per_m, self._dr, out=self._y_r)
+        self._r_y.fill(self.reference_m)
+        np.multiply(self._y_r_per_m, self._r_y, out=self._y_r)
+        self._r_x.fill(self.reference_m)
+        np.multiply(self._x_r_per_m, self._r_x, out=self._x_r)
         self._u_r = self.gain_file.u_r_per_m * self.reference_m
 
     @property
@@ -185,8 +193,13 @@ class SampledKernel:
         return self.u
 
     def estimate(self) -> np.ndarray:
-        """x_hat (5,) in plant coordinates for the current state, into `self.xhat` (for logs)."""
-        np.dot(self._T_xhat, self.zeta, out=self.xhat)
+        """x_hat (5,) in plant coordinates (deviation + the set-point's x_r), into `self.xhat`.
+
+        For a kernel stepped at t_(k-1) this is the estimate for t_k (the observers are
+        one-step predictors). Allocation-free; used by the logs, not by the control law.
+        """
+        np.dot(self._T_xhat, self.zeta, out=self._xhat_dev)
+        np.add(self._xhat_dev, self._x_r, out=self.xhat)
         return self.xhat
 
 

@@ -55,6 +55,7 @@ def build_gain_file(method: str, model: LinearModel, continuous: dict, rate_hz: 
     :param choices: values the paper leaves out, each {"field", "value", "why"}
     :raises firmware_py.gainfile.GainFileError: if the result would not load in the firmware
     """
+    rate_hz = float(rate_hz)
     gains = {k: np.asarray(v, float) if isinstance(v, (list, np.ndarray)) else v for k, v in continuous.items()}
     real = realize(method, model.A, model.B, model.C, gains)
     disc = discretize(real, rate_hz)

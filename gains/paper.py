@@ -43,7 +43,7 @@ def smo_null_space_basis() -> np.ndarray:
     The null space of C is spanned by the unit vectors of y1', y2', i_a; with N_C =
     [e2, e4, e5] the reduced error dynamics A11 - L1 A21 of the SMO are unstable for the
     published L1, with N_C = [-e2, e4, e5] (what scipy.linalg.null_space returns) they have
-    eigenvalues {-1.50, -3.45, -59.6}. tests/test_gains_paper.py checks both.
+    eigenvalues {-1.50, -3.45, -59.6}. tests/test_paper_gains.py checks both.
     """
     N = np.zeros((5, 3))
     N[1, 0] = -1.0

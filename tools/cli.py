@@ -16,7 +16,7 @@ SUBCOMMANDS = {
     "hil": ("tools.hil", "run a hardware-in-the-loop session: drive + controller processes on a CAN bus"),
     "report": ("tools.report", "figures and tables from MCAP session logs"),
     "bench": ("tools.bench", "benchmarks: print a table and save JSON"),
-    "gcs": ("tools.gcs", "ground station over MAVLink"),
+    "gcs": ("tools.gcs", "ground station over MAVLink (not built yet: the MAVLink issue comes after the HIL session)"),
 }
 
 
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
         if exc.name == module_name:
-            print(f"dsmc {name}: not available in this build", file=sys.stderr)
+            print(f"dsmc {name}: {help_text}", file=sys.stderr)
             return 2
         raise
     parser = argparse.ArgumentParser(prog=f"dsmc {name}", description=help_text)

@@ -37,17 +37,21 @@ def chattering(t_s: np.ndarray, u_v: np.ndarray) -> float:
 
 def sigma_reach_time(t_s: np.ndarray, sigma: np.ndarray, width: np.ndarray | float | None = None) -> float | None:
     """First time the sliding variable reaches zero: it changes sign, or |sigma| <= width
-    (the one-step decrement rho h: within it a sampled sliding mode is reached). None if never."""
+    (the one-step decrement rho h: within it a sampled sliding mode is reached). For a vector
+    sigma (the SMO's two surfaces) the time the last component gets there. None if never."""
     s = np.asarray(sigma, float).reshape(len(t_s), -1)
     if s.shape[1] == 0:
         return None
     w = np.zeros(s.shape[1]) if width is None else np.broadcast_to(np.asarray(width, float), (s.shape[1],))
-    reached = np.all(np.abs(s) <= w, axis=1)
-    crossed = np.zeros(len(t_s), bool)
-    crossed[1:] = np.all((np.sign(s[1:]) != np.sign(s[:-1])) | (s[1:] == 0.0) | (np.abs(s[1:]) <= w), axis=1)
-    hit = reached | crossed
-    idx = int(np.argmax(hit)) if hit.any() else None
-    return float(t_s[idx]) if idx is not None else None
+    times = []
+    for j in range(s.shape[1]):
+        c = s[:, j]
+        hit = np.abs(c) <= w[j]
+        hit[1:] |= (np.sign(c[1:]) != np.sign(c[:-1])) | (c[1:] == 0.0)
+        if not hit.any():
+            return None
+        times.append(float(t_s[int(np.argmax(hit))]))
+    return max(times)
 
 
 def control_metrics(t_s: np.ndarray, x: np.ndarray, xhat: np.ndarray, u_v: np.ndarray,

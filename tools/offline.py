@@ -224,7 +224,7 @@ def simulate_continuous(gain_files: Sequence[GainFile], *, duration_s: float = 5
             SR[ri] = sig[:, 0]
             for b, r in enumerate(reals):
                 m = r.closed["F"].shape[0]
-                UR[ri, b] = float(r.closed["Hout"] @ Z[b, n:n + m])
+                UR[ri, b] = float((r.closed["Hout"] @ Z[b, n:n + m])[0])
             ri += 1
             if ri == nrec:
                 break

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_py.gainfile import GainFileError, load_gain_file
+from plant_sim.disturbances import DisturbanceConfig
 from tools.metrics import control_metrics
 from tools.offline import simulate_continuous, simulate_sampled
 
@@ -81,13 +82,15 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     order = [m for m in METHODS]
     sw = [args.switching if m in ("aem-dsmc",) else "sign" for m in order]
+    dist = DisturbanceConfig(xi_x_enabled=not args.no_xi_x, xi_x_scale=args.xi_x_scale,
+                             xi_y_enabled=not args.no_xi_y, xi_y_scale=args.xi_y_scale)
     trajs = simulate_sampled([gfs[m] for m in order], duration_s=args.duration, substeps=args.substeps,
-                             switching=sw, progress=not args.quiet)
+                             switching=sw, progress=not args.quiet, disturbances=dist)
     elapsed = time.perf_counter() - t0
     results = {}
     for m, tr in zip(order, trajs):
         results[m] = control_metrics(tr.t_s, tr.x, tr.xhat, tr.u_v, tr.sigma, tr.switch_width)
-    doc = {"rate_hz": args.rate, "duration_s": args.duration, "substeps": args.substeps,
+    doc = {"rate_hz": args.rate, "disturbances": dist.as_dict(), "duration_s": args.duration, "substeps": args.substeps,
            "plant_step_s": 1.0 / (args.rate * args.substeps), "switching_aem": args.switching,
            "timing": "y_k at t_k, command from t_(k+1) (one-period delay), 1 um / 1 mV quantization, +-24 V",
            "methods": results, "paper": PAPER, "elapsed_s": elapsed,
@@ -98,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     if args.projected_too and args.switching != "projected":
         t1 = time.perf_counter()
         tp = simulate_sampled([gfs["aem-dsmc"]], duration_s=args.duration, substeps=args.substeps,
-                              switching="projected", progress=not args.quiet)[0]
+                              switching="projected", progress=not args.quiet, disturbances=dist)[0]
         doc["aem_dsmc_projected"] = control_metrics(tp.t_s, tp.x, tp.xhat, tp.u_v, tp.sigma, tp.switch_width)
         doc["aem_dsmc_projected"]["elapsed_s"] = time.perf_counter() - t1
         r = doc["aem_dsmc_projected"]
@@ -110,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     if args.continuous:
         t1 = time.perf_counter()
         ctr = simulate_continuous([gfs[m] for m in order], duration_s=args.duration, step_s=args.continuous_step,
-                                  progress=not args.quiet)
+                                  progress=not args.quiet, disturbances=dist)
         cres = {m: control_metrics(tr.t_s, tr.x, tr.xhat, tr.u_v, tr.sigma) for m, tr in zip(order, ctr)}
         doc["continuous"] = {"step_s": args.continuous_step, "methods": cres, "elapsed_s": time.perf_counter() - t1}
         print()
@@ -121,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             g2 = load_or_make(Path(args.gains_dir), rate)
             sub = max(1, int(round(args.rate * args.substeps / rate)))
             tr2 = simulate_sampled([g2[m] for m in order], duration_s=args.duration, substeps=sub,
-                                   switching=sw, progress=not args.quiet)
+                                   switching=sw, progress=not args.quiet, disturbances=dist)
             doc["rate_sweep"][f"{rate:g}"] = {m: {"energy": control_metrics(t.t_s, t.x, t.xhat, t.u_v)["energy"],
                                                    "chattering": control_metrics(t.t_s, t.x, t.xhat, t.u_v)["chattering"]}
                                               for m, t in zip(order, tr2)}
@@ -152,6 +155,10 @@ def register(ap: argparse.ArgumentParser) -> None:
                     help="also integrate the continuous closed loop by RK4 (the paper's setting; slow)")
     ap.add_argument("--continuous-step", type=float, default=1e-4, help="RK4 step of --continuous, s (default 1e-4)")
     ap.add_argument("--sweep-rates", default="", help="comma-separated rates (Hz) for energy against the rate")
+    ap.add_argument("--no-xi-x", action="store_true", help="switch the unmodelled dynamics (27) off")
+    ap.add_argument("--no-xi-y", action="store_true", help="switch the output disturbance (28) off")
+    ap.add_argument("--xi-x-scale", type=float, default=1.0, help="scale of (27) (default 1)")
+    ap.add_argument("--xi-y-scale", type=float, default=1.0, help="scale of (28) (default 1)")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     ap.add_argument("--quiet", action="store_true", help="no progress display")
     ap.set_defaults(func=run)
