@@ -18,6 +18,7 @@ psi1 = 0.05 on [10, 10.4) s, psi2 = 0.066 from 14 s and 0.066 - 0.065 = 0.001 af
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +66,21 @@ def xi_y(t: np.ndarray | float, cfg: DisturbanceConfig = PAPER_DISTURBANCES) -> 
         out[..., 1] += 0.066 * _heaviside(t_arr, 14.0) - 0.065 * _heaviside(t_arr, 14.4)
     out *= cfg.xi_y_scale
     return out
+
+
+def xi_y_at(t: float, cfg: DisturbanceConfig = PAPER_DISTURBANCES) -> tuple[float, float]:
+    """(28) at one instant t (s) as two floats (m): the scalar form of `xi_y` for the
+    real-time drive, ~50x cheaper than the array form; equal to it up to the last bit
+    of sin."""
+    if not cfg.xi_y_enabled:
+        return 0.0, 0.0
+    a = 0.012 + 0.12 * math.sin(12.0 * t)
+    b = 0.017 + 0.23 * math.sin(22.0 * t)
+    if cfg.pulses_enabled:
+        a += 0.05 * (t >= 10.0) - 0.05 * (t >= 10.4)
+        b += 0.066 * (t >= 14.0) - 0.065 * (t >= 14.4)
+    s = cfg.xi_y_scale
+    return a * s, b * s
 
 
 class XiX:

@@ -12,6 +12,8 @@ allocates nothing and the cost is about 30 small numpy calls per RK4 step.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from plant_sim.disturbances import PAPER_DISTURBANCES, DisturbanceConfig
@@ -54,6 +56,8 @@ class BatchRK4:
     :param substeps: RK4 steps per period (default 10, as the foundation issue asks)
     """
 
+    COEFF_CACHE_SIZE = 512  # advance_by: step lengths whose coefficients are kept
+
     # rows of the stage buffer phi
     _X, _ELONG, _VEL, _CUBE, _SIGN, _U = slice(0, 5), slice(5, 7), slice(7, 9), slice(9, 11), slice(11, 13), 13
 
@@ -84,6 +88,16 @@ class BatchRK4:
         coeffs = ([1.0, 0, 0, 0, 0], [1.0, 0.5 * dt, 0, 0, 0], [1.0, 0, 0.5 * dt, 0, 0], [1.0, 0, 0, dt, 0])
         self._M = [np.kron(np.array([c]), G) for c in coeffs]              # (9, 25) each
         self._Cf = np.kron(np.array([[1.0, dt / 6, dt / 3, dt / 3, dt / 6]]), np.eye(N_STATES))
+        # advance_by: the same coefficients as affine functions of dt (base + dt * slope)
+        slopes = ([0, 0, 0, 0, 0], [0, 0.5, 0, 0, 0], [0, 0, 0.5, 0, 0], [0, 0, 0, 1.0, 0])
+        self._M_base = [np.kron(np.array([[1.0, 0, 0, 0, 0]]), G) for _ in slopes]
+        self._M_slope = [np.kron(np.array([c], dtype=float), G) for c in slopes]
+        self._M_var = [np.zeros_like(m) for m in self._M_base]
+        self._Cf_base = np.kron(np.array([[1.0, 0, 0, 0, 0]]), np.eye(N_STATES))
+        self._Cf_slope = np.kron(np.array([[0, 1 / 6, 1 / 3, 1 / 3, 1 / 6]]), np.eye(N_STATES))
+        self._Cf_var = np.zeros_like(self._Cf_base)
+        self._var_dt = math.nan
+        self._coeff_cache: dict[float, tuple[list, np.ndarray]] = {}
         self._phi = np.zeros((14, B))
         self._stage_out = self._phi[0:9]
         self._elong = self._phi[self._ELONG]
@@ -99,14 +113,54 @@ class BatchRK4:
 
         The disturbance (27) does not depend on t, so no time argument is needed.
         """
-        phi, Wt, M0, M1, M2, M3 = self._phi, self._Wt, *self._M
+        self._steps(x, u, self._M, self._Cf, self.substeps)
+
+    def advance_by(self, x: np.ndarray, u: np.ndarray, duration_s: float) -> int:
+        """Advance `x` (batch, 5) in place by `duration_s` seconds with `u` (batch,) held:
+        n = ceil(|duration| / dt_max) equal RK4 steps (dt_max = h_s / substeps), so the step
+        never exceeds the period's and the same duration always gives the same result.
+        duration == h_s is exactly `advance`; duration 0 does nothing; a negative duration
+        integrates backwards (the real-time drive uses it to correct a prediction made for
+        a SYNC that came early). The stage coefficients are affine in dt, rebuilt into
+        preallocated buffers and kept for the first COEFF_CACHE_SIZE step lengths seen (the
+        drive's durations sit on a 1 us grid, so they repeat). Returns n.
+
+        :raises ValueError: for a non-finite duration.
+        """
+        d = float(duration_s)
+        if d == self.h_s:
+            self._steps(x, u, self._M, self._Cf, self.substeps)
+            return self.substeps
+        if not math.isfinite(d):
+            raise ValueError(f"duration_s must be finite, got {duration_s}")
+        if d == 0.0:
+            return 0
+        n = max(1, math.ceil(abs(d) / self.dt - 1e-12))
+        dt = d / n
+        cached = self._coeff_cache.get(dt)
+        if cached is not None:
+            self._steps(x, u, cached[0], cached[1], n)
+            return n
+        if dt != self._var_dt:
+            for Mv, base, slope in zip(self._M_var, self._M_base, self._M_slope):
+                np.multiply(slope, dt, out=Mv)
+                np.add(Mv, base, out=Mv)
+            np.multiply(self._Cf_slope, dt, out=self._Cf_var)
+            np.add(self._Cf_var, self._Cf_base, out=self._Cf_var)
+            self._var_dt = dt
+            if len(self._coeff_cache) < self.COEFF_CACHE_SIZE:  # repeated durations skip the rebuild
+                self._coeff_cache[dt] = ([m.copy() for m in self._M_var], self._Cf_var.copy())
+        self._steps(x, u, self._M_var, self._Cf_var, n)
+        return n
+
+    def _steps(self, x: np.ndarray, u: np.ndarray, M: list, Cf: np.ndarray, n: int) -> None:
+        phi, Wt, M0, M1, M2, M3 = self._phi, self._Wt, *M
         stage_out, elong, vel, cube, sign = self._stage_out, self._elong, self._vel, self._cube, self._sign
         dot, power, sgn = np.dot, np.power, np.sign
-        Cf = self._Cf
         cur, nxt = self._views
         phi[self._U] = u
         cur[1][:] = x.T
-        for _ in range(self.substeps):
+        for _ in range(n):
             c, _x, k1, k2, k3, k4 = cur
             dot(M0, c, out=stage_out); power(elong, 3, out=cube); sgn(vel, out=sign)
             dot(Wt, phi, out=k1)
@@ -120,6 +174,7 @@ class BatchRK4:
             cur, nxt = nxt, cur
         self._views = [cur, nxt]
         x[:] = cur[1].T
+
 
 def rhs_reference(model: LinearModel, cfg: DisturbanceConfig, x: np.ndarray, u: float) -> np.ndarray:
     """Plain x' = A x + B u + xi_x(x) for one state, for tests and solve_ivp."""
