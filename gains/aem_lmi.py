@@ -32,8 +32,10 @@ directly). As printed (25) has no minimiser: trace(P^-1) keeps falling as K grow
 control bound |K x_hat| <= u_max on the ultimate ellipsoid x_hat^T P2 x_hat <= beta/alpha:
 (beta/alpha) Y1 X^-1 Y1^T <= u_max^2, i.e. [[X, Y1^T], [Y1, alpha u_max^2 / beta]] >= 0.
 
-Scaling (18), (22)-(24) are invariant under (P2, P3, Q, eps1, eps2) -> s (P2, P3, Q, eps1, eps2),
+Scaling. (18), (22)-(24) are invariant under (P2, P3, Q, eps1, eps2) -> s (P2, P3, Q, eps1, eps2),
 (X, Y1) -> (X, Y1)/s; b is invariant too. Only eps1/eps2 matters: `normalise_eps` puts eps2 = 1.
+With c2 = 0 (what (27) gives for c1 = 0.012 on ||x|| <= 0.5) eps1, eps2 enter linearly, so
+`LmiOptions(free_ratio=True)` makes them variables under beta = 1 and one SDP optimises the ratio.
 
 Optional constraints (all sufficient, in the same X and P3, Chilali-Gahinet):
 * disk D(-q, r) for eig(A - BK): [[-r X, (A X - B Y1) + q X], [., -r X]] < 0; for eig(A - LC):
@@ -46,6 +48,7 @@ Optional constraints (all sufficient, in the same X and P3, Chilali-Gahinet):
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import cvxpy as cp
@@ -104,6 +107,9 @@ class LmiOptions:
     l_max: float | None = None
     margin: float = 1e-7
     """strictness of every '> 0', relative to the eps2 = 1 scale"""
+    free_ratio: bool = False
+    """c2 = 0 only: eps1, eps2 become variables with beta = eps1 mu + c1 eps2 = 1 (the scaling
+    normalisation), so one SDP optimises over the ratio eps1/eps2 exactly for a given alpha"""
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -113,12 +119,15 @@ class LmiOptions:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.c2 < 0:
             raise ValueError(f"c2 must be >= 0, got {self.c2!r}")
+        if self.free_ratio and self.c2 > 0:
+            raise ValueError("free_ratio needs c2 = 0: with c2 > 0, eps2 enters (22) as 1/eps2 and the ratio "
+                             "must be searched outside the SDP")
         if self.u_max is not None and not self.u_max > 0:
             raise ValueError(f"u_max must be > 0 volts, got {self.u_max!r}")
 
     def as_dict(self) -> dict:
         d = {k: getattr(self, k) for k in ("c1", "c2", "mu", "u_max", "theta", "objective", "k_max", "l_max",
-                                           "margin")}
+                                           "margin", "free_ratio")}
         d["ctrl_region"] = self.ctrl_region.as_dict() if self.ctrl_region else None
         d["obs_region"] = self.obs_region.as_dict() if self.obs_region else None
         return d
@@ -179,6 +188,12 @@ class AemProblem:
         self.p_g2 = cp.Parameter(nonneg=True, name="g2")            # (1 + 1/theta) c2 eps2
         self.p_inv_g1 = cp.Parameter(nonneg=True, name="inv_g1")    # 1 / ((1 + theta) c2 eps2)
         self.p_ubound = cp.Parameter(nonneg=True, name="alpha_umax2_over_beta")
+        if opts.free_ratio:
+            self.v_eps1 = cp.Variable(nonneg=True, name="eps1")
+            self.v_eps2 = cp.Variable(nonneg=True, name="eps2")
+            e1, e2 = self.v_eps1, self.v_eps2
+        else:
+            e1, e2 = self.p_eps1, self.p_eps2
         X, Q, P3, M = _sym(n), _sym(n), _sym(n), _sym(n)
         Y1 = cp.Variable((m, n))
         Y2 = cp.Variable((n, p))
@@ -191,10 +206,12 @@ class AemProblem:
         Sig = P3 @ A - Y2 @ C + A.T @ P3 - C.T @ Y2.T + self.p_alpha * P3 + self.p_g2 * I
         lmi23 = cp.bmat([[2 * P3 - Q, -Y2 @ C, -Y2, Z((n, n))],                                         # (23)
                          [-C.T @ Y2.T, -Sig, Y2, -P3],
-                         [-Y2.T, Y2.T, self.p_eps1 * I_p, Z((p, n))],
-                         [Z((n, n)), -P3, Z((n, p)), self.p_eps2 * I]])
+                         [-Y2.T, Y2.T, e1 * I_p, Z((p, n))],
+                         [Z((n, n)), -P3, Z((n, p)), e2 * I]])
         lmi24 = cp.bmat([[M, I], [I, P3]])                                                             # (24)
         cons = [_psd(lmi22, d), _psd(lmi23, d), _psd(lmi24, 0.0), X >> d * I, P3 >> d * I, Q >> d * I]
+        if opts.free_ratio:
+            cons.append(e1 * opts.mu + e2 * opts.c1 == 1.0)                                          # beta = 1
         if opts.u_max is not None:
             cons.append(_psd(cp.bmat([[X, Y1.T], [Y1, cp.reshape(self.p_ubound, (1, 1), order="C")]]), 0.0))
         cons += self._regions(X, Y1, P3, Y2, d)
@@ -221,7 +238,9 @@ class AemProblem:
                 continue
             if reg.kind == "disk":
                 q, r = -reg.a, reg.b
-                out.append(_psd(-cp.bmat([[-r * Pv, AP + q * Pv], [(AP + q * Pv).T, -r * Pv]]), 0.0))
+                # divided by r (same LMI, better scaled for a large disk)
+                S = (AP + q * Pv) / r
+                out.append(_psd(-cp.bmat([[-Pv, S], [S.T, -Pv]]), 0.0))
             else:
                 out.append(_psd(-(AP + AP.T + 2 * reg.a * Pv), 0.0))
                 out.append(_psd(AP + AP.T + 2 * reg.b * Pv, 0.0))
@@ -238,7 +257,9 @@ class AemProblem:
         if solver not in SOLVERS:
             raise ValueError(f"solver {solver!r} unknown; valid: {', '.join(SOLVERS)}")
         o = self.opts
-        beta = eps1 * o.mu + o.c1 * eps2                                                               # (19)
+        if o.free_ratio:
+            eps1, eps2 = 1.0 / o.mu, 1.0 / o.c1      # placeholders; beta = 1 is a constraint
+        beta = 1.0 if o.free_ratio else eps1 * o.mu + o.c1 * eps2                                       # (19)
         self.p_alpha.value = float(alpha)
         self.p_eps1.value = float(eps1)
         self.p_eps2.value = float(eps2)
@@ -248,13 +269,17 @@ class AemProblem:
         self.p_ubound.value = alpha * (o.u_max**2) / beta if o.u_max is not None else 0.0
         t0 = time.perf_counter()
         try:
-            kw = {"max_iter": 20000, "eps": 1e-7} if solver == "SCS" else {}
-            self.problem.solve(solver=solver, warm_start=True, **kw)
+            kw = {"max_iters": 5000, "eps_abs": 1e-7, "eps_rel": 1e-7} if solver == "SCS" else {}
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")         # the status says 'optimal_inaccurate' anyway
+                self.problem.solve(solver=solver, warm_start=True, **kw)
             status = str(self.problem.status)
-        except cp.error.SolverError as exc:
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
             status = f"solver_error: {exc}".splitlines()[0]
         dt = time.perf_counter() - t0
         self.n_solves += 1
+        if o.free_ratio and status == "optimal":
+            eps1, eps2 = float(self.v_eps1.value), float(self.v_eps2.value)
         sol = AemSolution(status=status, alpha=alpha, eps1=eps1, eps2=eps2, solve_s=dt, solver=solver)
         if status != "optimal":
             return sol
@@ -310,8 +335,14 @@ class PrintedProblem:
             cons.append(_psd(cp.bmat([[X, Y1.T], [Y1, np.array([[alpha * o.u_max**2 / beta]])]]), 0.0))
         prob = cp.Problem(cp.Minimize(cp.trace(X) + cp.trace(M)), cons)
         t0 = time.perf_counter()
-        prob.solve(solver=solver)
-        sol = AemSolution(status=str(prob.status), alpha=alpha, eps1=eps1, eps2=eps2,
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                prob.solve(solver=solver)
+            status = str(prob.status)
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            status = f"solver_error: {exc}".splitlines()[0]
+        sol = AemSolution(status=status, alpha=alpha, eps1=eps1, eps2=eps2,
                           solve_s=time.perf_counter() - t0, solver=solver)
         if sol.status == "optimal":
             Xv, P3v = _symv(X.value), _symv(P3.value)
@@ -323,14 +354,17 @@ class PrintedProblem:
         return sol
 
 
-def analyse_fixed_gains(A, B, C, K, L, alpha: float, *, c1: float, c2: float, mu: float, theta: float | None = None,
-                        solver: str = "CLARABEL", margin: float = 1e-9) -> dict:
-    """Best certificate of (18) for GIVEN gains: W(18) is linear in (P2, P3, eps1, eps2) once K, L are fixed.
+def analyse_fixed_gains(A, B, C, K, L, alpha: float, *, c1: float, c2: float, mu: float,
+                        solvers: tuple[str, ...] = SOLVERS, margin: float = 0.0, u_max: float | None = None) -> dict:
+    """Search a certificate of (18) for GIVEN gains: W(18) is linear in (P2, P3, eps1, eps2) once K, L are fixed.
 
-    Normalises beta = eps1 mu + c1 eps2 = 1 and maximises t with P1 >= t I, so the returned
-    b = sqrt(lambda_max(P1^-1) / alpha) is the smallest bound any block-diagonal quadratic V of
-    (17) proves at this alpha. Infeasible means no certificate of the form (18) exists at alpha.
-    Uses the exact W of the proof (cross term c2 eps2 I in block (1,2)); theta is ignored.
+    Normalises beta = eps1 mu + c1 eps2 = 1 and maximises t with P1 >= t I, so the solver's
+    b = sqrt(1 / (alpha t)) is the smallest bound a block-diagonal quadratic V of (17) proves at
+    this alpha. Uses the exact W of the proof (cross term c2 eps2 I in block (1,2)). Tries the
+    solvers in order; returns the statuses and, whenever a solver returned values (even
+    'optimal_inaccurate'), the variables, for gains.certificate to judge: the solver's word is
+    not taken. (Clarabel fails outright on the paper's (40): L ~ 2e4 makes this badly scaled.)
+    With u_max, also |K x_hat| <= u_max on the new ellipsoid: K P2^-1 K^T <= alpha u_max^2 (beta = 1).
     """
     A, B, C = (np.asarray(Mx, float) for Mx in (A, B, C))
     K = np.atleast_2d(np.asarray(K, float))
@@ -346,15 +380,26 @@ def analyse_fixed_gains(A, B, C, K, L, alpha: float, *, c1: float, c2: float, mu
                  [L.T @ P2, -L.T @ P3, -e1 * I_p, Z((p, n))],
                  [Z((n, n)), P3, Z((n, p)), -e2 * I]])
     cons = [_psd(-W, margin), P2 >> t * I, P3 >> t * I, e1 * mu + c1 * e2 == 1]
+    if u_max is not None:
+        cons.append(_psd(cp.bmat([[P2, K.T], [K, np.array([[alpha * u_max**2]])]]), 0.0))
     prob = cp.Problem(cp.Maximize(t), cons)
-    t0 = time.perf_counter()
-    try:
-        prob.solve(solver=solver)
-        status = str(prob.status)
-    except cp.error.SolverError as exc:
-        status = f"solver_error: {exc}".splitlines()[0]
-    out = {"status": status, "alpha": alpha, "solve_s": time.perf_counter() - t0}
-    if status == "optimal" and t.value is not None and t.value > 0:
-        out.update(P2=_symv(P2.value), P3=_symv(P3.value), eps1=float(e1.value), eps2=float(e2.value),
-                   bound_solver=float(np.sqrt(1.0 / (alpha * t.value))))
+    out: dict = {"alpha": alpha, "statuses": {}}
+    for solver in solvers:
+        t0 = time.perf_counter()
+        try:
+            kw = {"max_iters": 20000} if solver == "SCS" else {}
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                prob.solve(solver=solver, **kw)
+            status = str(prob.status)
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            status = f"solver_error: {exc}".splitlines()[0]
+        out["statuses"][solver] = status
+        out["solve_s"] = time.perf_counter() - t0
+        if P2.value is not None and e1.value is not None and status.startswith("optimal"):
+            out.update(solver=solver, status=status, P2=_symv(P2.value), P3=_symv(P3.value),
+                       eps1=float(e1.value), eps2=float(e2.value),
+                       bound_solver=float(np.sqrt(1.0 / (alpha * t.value))) if t.value and t.value > 0 else None)
+            break
+    out.setdefault("status", "; ".join(f"{k}: {v}" for k, v in out["statuses"].items()))
     return out

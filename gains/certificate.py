@@ -12,8 +12,15 @@ full, including the cross block (1,2) the printed (18) drops) and verifies:
 * T of Proposition 3 from (A13). The printed T = (1/alpha) ln{1 - (alpha/beta)[V(z_tr) + eta]}
   + t_r has a negative log argument whenever V(z_tr) > beta/alpha; inverting (A13) instead,
   the time after t_r until V2 <= (1 + eta) beta/alpha is (1/alpha) ln((V0 - beta/alpha) / (eta beta/alpha)).
+* optionally (u_max given) |K x_hat| <= u_max on the ultimate ellipsoid, the bound added to (25);
 * reported, not required: whether the sublevel set {V2 <= max(V0, beta/alpha)} keeps
   ||x|| = ||x_hat + e|| inside the region on which c1, c2 of (2) were estimated.
+
+Two figures for gains WITHOUT a certificate (the paper's (40): (41)-(42) are printed only in part):
+* `ultimate_bound_lower`: a constant xi_y is admissible, so any ultimate bound >= the norm of its
+  steady state; for (40) with mu = 0.0016 this is 0.148 > 0.0549 = sqrt(0.00301), the printed b.
+* `c2_limit`: W < 0 contains a bounded-real inequality, so no certificate exists once
+  c2 >= 1/||xi_x -> x||_inf^2 (4.7e-3 for (40), 5.6e-4 at alpha = 0.25).
 """
 from __future__ import annotations
 
@@ -106,13 +113,16 @@ class CertificateReport:
 
 def check_certificate(A, B, C, K, L, P2, P3, *, alpha: float, eps1: float, eps2: float, c1: float, c2: float,
                       mu: float, z0: np.ndarray | None = None, eta: float = 0.05, t_r: float = 0.0,
-                      region_radius: float | None = None, rel_tol: float = 0.0) -> CertificateReport:
+                      region_radius: float | None = None, rel_tol: float = 0.0,
+                      u_max: float | None = None) -> CertificateReport:
     """Verify (18) and recompute b, T for given variables; never raises on a bad certificate.
 
     :param z0: [x_hat; e] at t_r (default [0; x0] of Section 5.6)
     :param eta: T is the time until V2 <= (1 + eta) beta/alpha, i.e. ||z|| <= sqrt(1 + eta) b
     :param t_r: reaching time of Proposition 2, s, added to T
     :param rel_tol: W must satisfy lambda_max(W) < -rel_tol * max|W| (0: plain strict negativity)
+    :param u_max: V; if given, also require |K x_hat| <= u_max on the ultimate ellipsoid, i.e.
+        sqrt(beta/alpha K P2^-1 K^T) <= u_max (the bound added to (25))
     """
     A, B, C, K, L, P2, P3 = (np.atleast_2d(np.asarray(M, float)) for M in (A, B, C, K, L, P2, P3))
     n = A.shape[0]
@@ -148,9 +158,15 @@ def check_certificate(A, B, C, K, L, P2, P3, *, alpha: float, eps1: float, eps2:
     else:
         lmax_inv = tr_inv = float("inf")
     bound = math.sqrt(boa * lmax_inv) if np.isfinite(lmax_inv) and boa > 0 else float("inf")          # step (vi)
+    u_peak = float("inf")
+    if l2 > 0 and boa > 0:
+        u_peak = math.sqrt(boa * float((K @ np.linalg.solve(P2, K.T)).max()))
+        if u_max is not None and not u_peak <= u_max * (1 + 1e-6):
+            reasons.append(f"|K x_hat| reaches {u_peak:.4g} V > u_max = {u_max:g} V on the ultimate ellipsoid")
     rep = CertificateReport(ok=not reasons, reasons=reasons, lambda_max_W=lw, lambda_min_P2=l2, lambda_min_P3=l3,
                             eig_ctrl=ec, eig_obs=eo, beta=beta, beta_over_alpha=boa, lambda_max_Pinv=lmax_inv,
                             trace_Pinv=tr_inv, bound=bound, t_r_s=t_r)
+    rep.extra["u_peak_v"] = u_peak
     if l2 > 0 and l3 > 0 and boa > 0:
         z0 = np.concatenate([np.zeros(n), PAPER_X0]) if z0 is None else np.asarray(z0, float)
         P1 = np.block([[P2, np.zeros((n, n))], [np.zeros((n, n)), P3]])
@@ -182,4 +198,46 @@ def check_from_certificate_dict(A, B, C, continuous: dict, cert: dict, **kw) -> 
                              alpha=float(cert["alpha"]), eps1=float(cert["eps1"]), eps2=float(cert["eps2"]),
                              c1=float(cert["c1"]), c2=float(cert["c2"]), mu=float(cert["mu"]),
                              t_r=float(cert.get("t_r_s", 0.0) or 0.0),
-                             region_radius=cert.get("region_radius"), **kw)
+                             region_radius=cert.get("region_radius"), u_max=cert.get("u_max_v"), **kw)
+
+
+def ultimate_bound_lower(A, B, C, K, L, xi_y_norm: float) -> float:
+    """A lower bound on ANY ultimate bound of z = [x_hat; e] in (16), numpy only.
+
+    xi_x = 0 and a constant xi_y with ||xi_y|| = xi_y_norm are admissible under (2); the
+    trajectory then tends to z_ss = -Acal^-1 F_y xi_y with F_y = [L; -L] of (16), so every valid
+    b >= xi_y_norm * sigma_max(Acal^-1 F_y). Needs A - BK and A - LC Hurwitz.
+    """
+    A, B, C, K, L = (np.atleast_2d(np.asarray(M, float)) for M in (A, B, C, K, L))
+    n = A.shape[0]
+    Acal = np.block([[A - B @ K, L @ C], [np.zeros((n, n)), A - L @ C]])
+    Fy = np.vstack([L, -L])
+    G0 = np.linalg.solve(Acal, Fy)
+    return float(xi_y_norm * np.linalg.svd(G0, compute_uv=False).max())
+
+
+def c2_limit(A, B, C, K, L, alpha: float = 0.0, n_freq: int = 2000) -> dict:
+    """The largest c2 for which ANY certificate (18) can exist for these gains, numpy only.
+
+    W(18) < 0 contains, on (x_hat, e, xi_x), the bounded-real inequality of z' = Acal z + [0; I] xi_x,
+    x = [I I] z, shifted by alpha/2 with gain 1/sqrt(c2) (KYP lemma; a block-diagonal P1 only
+    restricts it further). So W < 0 needs gamma = ||[I I](sI - Acal - alpha/2)^-1 [0; I]||_inf
+    < 1/sqrt(c2). gamma is sampled on a log grid (a lower bound of the true norm), so
+    c2 >= c2_max = 1/gamma^2 rules a certificate out rigorously.
+    """
+    A, B, C, K, L = (np.atleast_2d(np.asarray(M, float)) for M in (A, B, C, K, L))
+    n = A.shape[0]
+    Acal = np.block([[A - B @ K, L @ C], [np.zeros((n, n)), A - L @ C]]) + 0.5 * alpha * np.eye(2 * n)
+    if np.linalg.eigvals(Acal).real.max() >= 0:
+        return {"alpha": alpha, "gamma": float("inf"), "c2_max": 0.0, "omega": None}
+    F = np.vstack([np.zeros((n, n)), np.eye(n)])
+    H = np.hstack([np.eye(n), np.eye(n)])
+    eig_abs = np.abs(np.linalg.eigvals(Acal))
+    w = np.concatenate([[0.0], np.logspace(np.log10(eig_abs.min()) - 3, np.log10(eig_abs.max()) + 2, n_freq)])
+    best, wb = 0.0, 0.0
+    I2 = np.eye(2 * n)
+    for om in w:
+        s = float(np.linalg.svd(H @ np.linalg.solve(1j * om * I2 - Acal, F), compute_uv=False)[0])
+        if s > best:
+            best, wb = s, om
+    return {"alpha": alpha, "gamma": best, "c2_max": 1.0 / best**2, "omega": float(wb)}

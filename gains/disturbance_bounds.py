@@ -16,8 +16,9 @@ c2(c1, radius) = max(0, sup_{0 < ||x|| <= radius} (||xi_x(x)||^2 - c1) / ||x||^2
 maximising along rays: a fixed, seeded set of directions (all sign patterns of the velocity
 axes, the axes, and random unit vectors) times a log-spaced radial grid, then a safety factor.
 It is a sampled estimate, not a proof; the factor and the sample count are written with it.
-With the paper's c1 = 0.012, ||xi_x||^2 stays below c1 up to ||x|| ~ 2 m: c2 = 0 on the
-default region (c1 alone covers (27) there, with a factor ~ 700 to spare).
+With the paper's c1 = 0.012, ||xi_x||^2 stays below c1 on ||x|| <= 1.5 (c2 = 0 there; 3e-4 on
+||x|| <= 2): c1 alone covers (27) on the default region, ~ 700 times over. The tight pair
+c1 = 1e-5 (1.7 x the floor), c2 = 2.8e-5 on ||x|| <= 0.5 shows what a realistic c2 looks like.
 
 xi_y of (28): the box bound |xi_y,1| <= 0.012 + 0.12 + 0.05, |xi_y,2| <= 0.017 + 0.23 + 0.066
 gives ||xi_y|| <= XI_Y_BOUND_M = 0.362 m (c3 = 0.131 m^2); this is the default for the sliding

@@ -1,0 +1,320 @@
+"""`dsmc gains`: synthesise a controller's gains into a gain file, or check an existing file.
+
+    dsmc gains --method aem-dsmc --rate 1000 --out gains/aem-1000hz.json            (fast search)
+    dsmc gains --method aem-dsmc --rate 1000 --alpha 0.25 --eps1 0.05 --eps2 1 --out F
+    dsmc gains --method aem-dsmc --search alg1 --obs-disk=-100,99.5 --k-max 5 --out F
+    dsmc gains --method aem-dsmc --search fast --objective bound --polish --out F
+    dsmc gains --method pole-placement --rate 1000 --out F
+    dsmc gains --check gains/paper-aem-dsmc-1000hz.json
+
+Exit status: 0 written / certified, 1 check rejected, 2 usage error, 3 infeasible or solver failure
+(nothing is written unless the solver says optimal AND the independent check certifies it).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from plant_sim.model import PAPER_MODEL
+
+METHODS = ("aem-dsmc", "sf-smc", "lqr-smo", "pole-placement")
+
+
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two numbers A,B (e.g. -300,290), got {text!r}") from None
+    return a, b
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Add the arguments of `dsmc gains` and set its handler."""
+    parser.add_argument("--method", choices=METHODS, default="aem-dsmc")
+    parser.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default 1000)")
+    parser.add_argument("--out", help="gain file to write")
+    parser.add_argument("--check", metavar="FILE", help="run the certificate check on an existing gain file")
+    g = parser.add_argument_group("AEM scalars (fixed) or a search")
+    g.add_argument("--alpha", type=float, help="decay rate alpha of (8), 1/s")
+    g.add_argument("--eps1", type=float, help="weight of ||xi_y||^2 (proof's role, (A11))")
+    g.add_argument("--eps2", type=float, help="weight of ||xi_x||^2 (proof's role, (A11)); only eps1/eps2 matters")
+    g.add_argument("--search", choices=("alg1", "fast"), help="search the scalars (default fast when none given)")
+    g.add_argument("--objective", choices=("trace", "bound"), default="trace",
+                   help="per-SDP objective: trace of (25) or lambda_max(P^-1) (= b directly)")
+    d = parser.add_argument_group("disturbance bounds, assumption (2)")
+    d.add_argument("--c1", type=float, default=0.012, help="(m/s^2)^2, default 0.012 of Section 5.4")
+    d.add_argument("--c2", type=float, default=None, help="default: estimated from (27) on --region-radius")
+    d.add_argument("--region-radius", type=float, default=0.5, help="region ||x|| <= R where (2) is assumed")
+    d.add_argument("--xi-y-bound", type=float, default=None, help="||xi_y|| bound, m (default: (28) box, 0.362)")
+    d.add_argument("--rho-margin", type=float, default=0.2, help="rho = (1 + margin) ||K L|| xi_y_bound")
+    c = parser.add_argument_group("constraints")
+    c.add_argument("--u-max", type=float, default=1.0, help="|K x_hat| <= u_max on the ellipsoid, V (default 1)")
+    c.add_argument("--obs-disk", type=_pair, metavar="CENTER,RADIUS",
+                   help="eig(A - LC) in this disk, 1/s; write --obs-disk=-100,99.5 (a leading '-' needs the '=')")
+    c.add_argument("--ctrl-disk", type=_pair, metavar="CENTER,RADIUS", help="eig(A - BK) in this disk, 1/s")
+    c.add_argument("--obs-strip", type=_pair, metavar="HMIN,HMAX", help="-HMAX < Re eig(A - LC) < -HMIN")
+    c.add_argument("--ctrl-strip", type=_pair, metavar="HMIN,HMAX", help="-HMAX < Re eig(A - BK) < -HMIN")
+    c.add_argument("--k-max", type=float, help="||K||_2 <= k_max (sufficient LMI)")
+    c.add_argument("--l-max", type=float, help="||L||_2 <= l_max (sufficient LMI)")
+    s = parser.add_argument_group("solver")
+    s.add_argument("--solver", choices=("clarabel", "scs"), default="clarabel")
+    s.add_argument("--no-fallback", action="store_true", help="do not retry a fixed-scalar solve with SCS when Clarabel fails")
+    s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    s.add_argument("--polish", action="store_true",
+                   help="re-certify the final K, L with analysis SDPs (W(18) is linear in P2, P3 for fixed gains); "
+                        "keeps the smaller checked b")
+    parser.set_defaults(func=run)
+
+
+def _err(msg: str) -> None:
+    print(f"dsmc gains: {msg}", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    warnings.filterwarnings("ignore", module="cvxpy")
+    if args.check:
+        return run_check(args.check)
+    if not args.out:
+        _err("--out FILE is required (or --check FILE)")
+        return 2
+    if args.method != "aem-dsmc":
+        from gains.baselines import design
+        from gains.gainfile import write_gain_file
+        doc = design(args.method, args.rate)
+        write_gain_file(doc, args.out)
+        cont = doc["continuous"]
+        print(f"{args.method} at {args.rate:g} Hz -> {args.out}")
+        for k, v in cont.items():
+            print(f"  {k:6s} = {np.array2string(np.asarray(v), precision=4, suppress_small=True)}")
+        print(f"  discrete spectral radius = {doc['discrete']['spectral_radius']:.6f}")
+        return 0
+    return run_aem(args)
+
+
+def build_options(args: argparse.Namespace, free_ratio: bool = False):
+    """LmiOptions and the disturbance/rho figures from the command line (see gains.disturbance_bounds)."""
+    from gains.aem_lmi import LmiOptions, Region
+    from gains.disturbance_bounds import XI_Y_BOUND_M, c2_for_c1
+    from gains.search import mu_for
+    if args.c2 is None:
+        db = c2_for_c1(args.c1, args.region_radius)
+        c2, c2_how = db.c2, db.how
+    else:
+        c2, c2_how = args.c2, "given on the command line"
+    xi = XI_Y_BOUND_M if args.xi_y_bound is None else args.xi_y_bound
+    regions = {}
+    for key, kind, val in (("ctrl_region", "disk", args.ctrl_disk), ("obs_region", "disk", args.obs_disk),
+                           ("ctrl_region", "strip", args.ctrl_strip), ("obs_region", "strip", args.obs_strip)):
+        if val is not None:
+            if key in regions:
+                raise ValueError(f"give one region per loop: --{key.split('_')[0]}-disk or --{key.split('_')[0]}-strip")
+            regions[key] = Region(kind, *val)
+    opts = LmiOptions(c1=args.c1, c2=c2, mu=mu_for(xi, args.rho_margin), u_max=args.u_max, objective=args.objective,
+                      k_max=args.k_max, l_max=args.l_max, free_ratio=free_ratio and c2 == 0, **regions)
+    return opts, {"c2_how": c2_how, "xi_y_bound": xi}
+
+
+def _relax_hint(args) -> str:
+    hints = []
+    if args.alpha is not None:
+        hints.append("a smaller --alpha")
+    for flag in ("obs_disk", "ctrl_disk", "obs_strip", "ctrl_strip", "k_max", "l_max"):
+        if getattr(args, flag) is not None:
+            hints.append(f"a wider --{flag.replace('_', '-')}")
+    hints.append("a larger --u-max")
+    if args.c2 is not None and args.c2 > 0:
+        hints.append("a smaller --c2 (or a larger --c1 with c2 estimated)")
+    if args.eps1 is not None:
+        hints.append("another --eps1/--eps2 ratio (or --search fast)")
+    return ", ".join(hints)
+
+
+def run_aem(args: argparse.Namespace) -> int:
+    from gains.search import Evaluator, algorithm1, fast_search, progress_to_stderr
+    fixed = args.alpha is not None or args.eps1 is not None or args.eps2 is not None
+    if fixed and args.search:
+        _err("give either --alpha/--eps1/--eps2 or --search, not both")
+        return 2
+    if fixed and None in (args.alpha, args.eps1, args.eps2):
+        _err("fixed scalars need all of --alpha, --eps1, --eps2")
+        return 2
+    search = None if fixed else (args.search or "fast")
+    try:
+        opts, info = build_options(args, free_ratio=(search == "fast"))
+    except ValueError as exc:
+        _err(str(exc))
+        return 2
+    # SCS is the fallback of a single solve; in a search a Clarabel failure counts as "not certified"
+    # (it happens at infeasible points, where SCS would only spend seconds to say the same)
+    ev = Evaluator(PAPER_MODEL.A, PAPER_MODEL.B, PAPER_MODEL.C, opts, solver=args.solver,
+                   fallback=None if (args.no_fallback or search) else "SCS",
+                   progress=None if args.quiet else progress_to_stderr)
+    if search is None:
+        pt = ev(args.alpha, args.eps1 / args.eps2, "fixed")
+        declared, n_sdp, label = pt, 1, "fixed scalars"
+        if not pt.certified:
+            if pt.status == "optimal":
+                why = "the solver says optimal but the check rejects it: " + "; ".join(pt.report.reasons)
+            elif pt.status.startswith("infeasible"):
+                why = f"status {pt.status}"
+            else:
+                why = f"status {pt.status}: the solver did not converge; another --solver may help"
+            _err(f"the LMIs (22)-(24) have no certified solution at alpha = {args.alpha:g}, "
+                 f"eps1/eps2 = {args.eps1 / args.eps2:.4g} ({why}); try {_relax_hint(args)}")
+            return 3
+    else:
+        res = algorithm1(ev) if search == "alg1" else fast_search(ev)
+        declared, n_sdp, label = res.declared, res.n_sdp, search
+        if search == "alg1" and res.best is not None and declared is not None and res.best.bound < declared.bound:
+            print(f"note: Algorithm 1 declares its last feasible point (step (v)), b = {declared.bound:.4g}; "
+                  f"the best point it visited has b = {res.best.bound:.4g}", file=sys.stderr)
+        if declared is None:
+            statuses = sorted({p.status for p in res.points})
+            _err(f"no certified solution found by --search {search} ({n_sdp} SDPs, statuses: {', '.join(statuses)}); "
+                 f"try {_relax_hint(args)}")
+            return 3
+    return write_aem(args, opts, info, declared, n_sdp, label, ev)
+
+
+def write_aem(args, opts, info, pt, n_sdp: int, label: str, ev) -> int:
+    from gains.certificate import check_certificate
+    from gains.gainfile import build_gain_file, write_gain_file
+    from gains.search import rho_for
+    import copy
+    from gains.search import polish, progress_to_stderr
+    sol = copy.copy(pt.solution)
+    A, B, C = PAPER_MODEL.A, PAPER_MODEL.B, PAPER_MODEL.C
+    rr = rho_for(sol.K, sol.L, info["xi_y_bound"], args.rho_margin)
+    polished = None
+    if args.polish:
+        polished = polish(A, B, C, sol.K, sol.L, opts, sol.alpha, progress=None if args.quiet else progress_to_stderr)
+        if polished is not None and polished["bound"] < pt.bound:
+            n_sdp += polished["n_sdp"]
+            sol.vars = {"P2": polished["P2"], "P3": polished["P3"], "synthesis": {k: v for k, v in sol.vars.items()},
+                        "synthesis_alpha": sol.alpha, "synthesis_eps1": sol.eps1, "synthesis_eps2": sol.eps2,
+                        "synthesis_bound": pt.bound}
+            sol.alpha, sol.eps1, sol.eps2 = polished["alpha"], polished["eps1"], polished["eps2"]
+            label += "+polish"
+        else:
+            polished = None
+    rep = check_certificate(A, B, C, sol.K, sol.L, sol.vars["P2"], sol.vars["P3"], alpha=sol.alpha, eps1=sol.eps1,
+                            eps2=sol.eps2, c1=opts.c1, c2=opts.c2, mu=opts.mu, t_r=rr["t_r_s"],
+                            region_radius=args.region_radius, u_max=opts.u_max)
+    if not rep.ok:
+        _err("internal: the declared point does not pass the check: " + "; ".join(rep.reasons))
+        return 3
+    v = sol.vars
+    lmi_vars = v["synthesis"] if polished else v
+    cert = {"P2": v["P2"], "P3": v["P3"], "X": lmi_vars["X"], "Q": lmi_vars["Q"], "R": lmi_vars["R"], "M": lmi_vars["M"],
+            "Y1": lmi_vars["Y1"], "Y2": lmi_vars["Y2"],
+            "lmi_variables": "of the synthesis SDP" + (f" (alpha = {v['synthesis_alpha']:.6g}, eps1 = "
+                             f"{v['synthesis_eps1']:.6g}, eps2 = {v['synthesis_eps2']:.6g}, b = {v['synthesis_bound']:.6g});"
+                             " P2, P3, alpha, eps1, eps2 re-certified by the analysis SDP (--polish)" if polished else ""),
+            "alpha": sol.alpha, "eps1": sol.eps1, "eps2": sol.eps2, "c1": opts.c1, "c2": opts.c2,
+            "mu": opts.mu, "beta": rep.beta, "bound": rep.bound, "trace_Pinv": rep.trace_Pinv,
+            "lambda_max_W": rep.lambda_max_W, "lambda_max_Pinv": rep.lambda_max_Pinv, "T_s": rep.T_s,
+            "T_eta": 0.05, "T_z0": "[0; x0 of 5.6]", "t_r_s": rr["t_r_s"], "region_radius": args.region_radius,
+            "region_radius_needed": rep.region_radius_needed, "u_max_v": opts.u_max,
+            "checked_by": "gains.certificate.check_certificate (numpy): W of (18) with the proof's roles"}
+    choices = [
+        {"field": "continuous.rho", "value": rr["rho"],
+         "why": f"Proposition 2: rho = (1 + {args.rho_margin}) ||K5|| xi_y_bound, K5 = K L, xi_y_bound = "
+                f"{info['xi_y_bound']:.4g} m, so rho > delta1 = {rr['delta1']:.4g} >= |K5 xi_y|; "
+                f"kappa = {rr['kappa']:.4g} V/s, t_r = |sigma0|/kappa"},
+        {"field": "certificate.mu", "value": opts.mu,
+         "why": "(19): mu = rho^2/(K5 K5^T) = (1 + margin)^2 xi_y_bound^2 >= ||xi_y||^2, fixed before the SDP"},
+        {"field": "certificate.c1", "value": opts.c1, "why": "assumption (2), Section 5.4 unless given"},
+        {"field": "certificate.c2", "value": opts.c2, "why": info["c2_how"]},
+        {"field": "certificate.eps2", "value": sol.eps2,
+         "why": "(18), (22)-(24) depend on eps1/eps2 only: normalised (eps2 = 1, or beta = 1 in the fast search)"},
+        {"field": "certificate.u_max_v", "value": opts.u_max,
+         "why": "(25) is unbounded as printed: |K x_hat| <= u_max on the ultimate ellipsoid"},
+    ]
+    inputs = {"method": "aem-dsmc", "rate_hz": args.rate, "search": label, "alpha": args.alpha, "eps1": args.eps1,
+              "eps2": args.eps2, "options": opts.as_dict(), "xi_y_bound": info["xi_y_bound"],
+              "rho_margin": args.rho_margin, "region_radius": args.region_radius, "solver": args.solver,
+              "fallback": not args.no_fallback}
+    doc = build_gain_file("aem-dsmc", PAPER_MODEL, {"K": sol.K, "L": sol.L, "rho": rr["rho"], "mu": opts.mu},
+                          args.rate, certificate=cert, choices=choices, inputs=inputs, solver=sol.solver,
+                          extra_provenance={"search": label, "n_sdp": n_sdp, "tool": "dsmc gains"},
+                          description=f"AEM-DSMC synthesised by dsmc gains ({label})")
+    write_gain_file(doc, args.out)
+    total_s = sum(p.solve_s for p in ev.points)
+    print_summary(sol, rep, rr, n_sdp, total_s, label, args.out)
+    return 0
+
+
+def _fmt(a) -> str:
+    return np.array2string(np.asarray(a), precision=4, suppress_small=False, max_line_width=120)
+
+
+def _eigs(e) -> str:
+    return ", ".join(f"{z.real:.4g}{z.imag:+.3g}j" if abs(z.imag) > 1e-9 else f"{z.real:.4g}" for z in np.sort_complex(e))
+
+
+def print_summary(sol, rep, rr, n_sdp, total_s, label, out) -> None:
+    rows = [("search", label), ("SDPs solved", str(n_sdp)), ("solve time (all SDPs)", f"{total_s:.2f} s"),
+            ("alpha", f"{sol.alpha:.5g} 1/s"), ("eps1 (xi_y)", f"{sol.eps1:.5g}"), ("eps2 (xi_x)", f"{sol.eps2:.5g}"),
+            ("beta/alpha", f"{rep.beta_over_alpha:.5g}"), ("lambda_max W(18)", f"{rep.lambda_max_W:.3e}"),
+            ("bound b (with sqrt)", f"{rep.bound:.5g}  (z = [x_hat; e], mixed units)"),
+            ("T (Prop. 3, eta=0.05)", f"{rep.T_s:.4g} s" + ("  (z0 = [0; x0] already inside)" if rep.T_s == rep.t_r_s else "")),
+            ("|x| reach of {V<=max(V0,b/a)}", f"{rep.region_radius_needed:.4g} (c1, c2 assumed on |x| <= "
+                                              f"{rep.extra.get('region_radius')})"),
+            ("rho", f"{rr['rho']:.5g} V/s"), ("t_r per |sigma0|", f"{rr['t_r_per_unit_sigma0_s']:.4g} s/V"),
+            ("eig(A - BK)", _eigs(rep.eig_ctrl)), ("eig(A - LC)", _eigs(rep.eig_obs)),
+            ("K", _fmt(sol.K)), ("L^T", _fmt(sol.L.T)), ("written", str(out))]
+    w = max(len(r[0]) for r in rows)
+    print("CERTIFIED by the independent check")
+    for k, v in rows:
+        v = v.replace("\n", "\n" + " " * (w + 3))
+        print(f"{k:<{w}} | {v}")
+
+
+def run_check(path: str) -> int:
+    """`dsmc gains --check FILE`: the verdict of gains.certificate on a gain file."""
+    from gains.certificate import c2_limit, check_from_certificate_dict, ultimate_bound_lower
+    from gains.disturbance_bounds import XI_Y_BOUND_M
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        _err(f"cannot read {path}: {exc}")
+        return 2
+    if doc.get("method") != "aem-dsmc":
+        _err(f"{path}: method {doc.get('method')!r} carries no AEM certificate (only aem-dsmc does)")
+        return 2
+    A, B, C = (np.array(doc["plant"][k], float) for k in ("A", "B", "C"))
+    cont = doc["continuous"]
+    K, L = np.atleast_2d(np.array(cont["K"], float)), np.array(cont["L"], float)
+    cert = doc.get("certificate") or {}
+    print(f"{path}:")
+    ec, eo = np.linalg.eigvals(A - B @ K), np.linalg.eigvals(A - L @ C)
+    print(f"  eig(A - BK) = {_eigs(ec)}  ({'Hurwitz' if ec.real.max() < 0 else 'NOT Hurwitz'})")
+    print(f"  eig(A - LC) = {_eigs(eo)}  ({'Hurwitz' if eo.real.max() < 0 else 'NOT Hurwitz'})")
+    if ec.real.max() < 0 and eo.real.max() < 0:
+        for label, xi in (("file's mu", math.sqrt(float(cert["mu"])) if "mu" in cert else None),
+                          ("(28) box bound", XI_Y_BOUND_M)):
+            if xi is not None:
+                print(f"  any ultimate bound of z >= {ultimate_bound_lower(A, B, C, K, L, xi):.4g} "
+                      f"(constant xi_y with ||xi_y|| = {xi:.4g} m, {label})")
+        alphas = sorted({0.0, float(cert["alpha"])}) if "alpha" in cert else [0.0]
+        for a in alphas:
+            lim = c2_limit(A, B, C, K, L, a)
+            print(f"  no certificate (18) at alpha = {a:g} can exist for c2 >= {lim['c2_max']:.3g} "
+                  f"(||xi_x -> x||_inf >= {lim['gamma']:.4g}, bounded-real necessity)")
+        if "bound_printed" in cert:
+            print(f"  printed bound {cert['bound_printed']} is beta/alpha * lambda_max without the square root; "
+                  f"with it: {math.sqrt(cert['bound_printed']):.4g}")
+    try:
+        rep = check_from_certificate_dict(A, B, C, cont, cert)
+    except KeyError as exc:
+        print(f"  NOT CERTIFIED: certificate.{exc.args[0]} is missing, so W(18) cannot be rebuilt "
+              "(the paper prints (41)-(42) only partly: no usable P2, P3)")
+        return 1
+    print("  " + rep.summary())
+    return 0 if rep.ok else 1
