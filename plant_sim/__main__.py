@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-seconds", default=None, help="stop after this many wall-clock seconds")
     ap.add_argument("--cpu", default=None,
                     help="CPU list to pin the drive to, e.g. 0 or 0,1 (keep it off the controller's core)")
+    ap.add_argument("--rt", choices=("auto", "off"), default="auto",
+                    help="auto: SCHED_FIFO in real time where the OS grants it (the drive never spins); off")
     return ap
 
 
@@ -111,7 +113,7 @@ def parse_config(argv: list[str] | None = None):
     return DriveConfig(bus=a.bus, mode=a.mode, rate_hz=rate, trigger=a.trigger, substeps=substeps, x0=x0,
                        u_limit_v=u_limit, bitrate=bitrate, watchdog_ms=wd, xi_x=not a.no_xi_x,
                        xi_y=not a.no_xi_y, log_path=a.log, summary_path=a.summary, max_seconds=max_s,
-                       cpus=cpus)
+                       cpus=cpus, rt=a.rt)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -81,6 +81,10 @@ LINK_FIELDS = (
 )
 
 
+DRIVE_FIFO_PRIORITY = 5
+"""below the controller's (firmware_py.rt.FIFO_PRIORITY = 10)"""
+
+
 @dataclass
 class DriveConfig:
     """Run-time parameters of the drive node (units in the names).
@@ -107,11 +111,14 @@ class DriveConfig:
     max_seconds: float | None = None
     node_id: int = DEFAULT_DRIVE_NODE_ID
     cpus: tuple | None = None  # CPU affinity of the drive (and its logger), None: the OS's choice
+    rt: str = "auto"  # "auto": SCHED_FIFO (below the controller's priority) in real time; "off"
 
     def validate(self) -> None:
         """:raises ValueError: naming the offending parameter and what would be valid."""
         if self.mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode {self.mode!r}: must be lockstep or realtime")
+        if self.rt not in ("auto", "off"):
+            raise ValueError(f"rt {self.rt!r}: must be auto or off")
         if self.trigger not in ("sync", "free"):
             raise ValueError(f"trigger {self.trigger!r}: must be sync or free")
         if self.trigger == "free" and self.mode != "realtime":
@@ -356,6 +363,7 @@ class DriveNode:
         self._running_wall_ns = 0
         self._t0_ns = 0                # real time: sample clock origin
         self._last_sample_us = 0       # real time SYNC: plant time of the last event, us
+        self._status_every = max(1, int(round(config.rate_hz / 10.0)))
         self._started = False          # real time: first sample taken
         self._next_tick_ns = 0         # free trigger
         self._next_hb_ns = 0
@@ -395,6 +403,7 @@ class DriveNode:
         cfg = self.cfg
         if cfg.cpus:
             os.sched_setaffinity(0, cfg.cpus)
+        self.rt_granted = self._apply_rt()
         if self.link is None:
             self.link = open_link(cfg.bus, cfg.node_id)
         if cfg.log_path:
@@ -411,6 +420,19 @@ class DriveNode:
         gc.collect()
         gc.freeze()  # the objects made so far are never scanned again: short gen2 passes
         self._set_state(DriveState.IDLE, "boot complete")
+
+    def _apply_rt(self) -> dict:
+        """SCHED_FIFO for the real-time drive: it blocks in recv between events and never
+        spins, so RT priority cannot starve the machine or hit RT throttling; it keeps the
+        SYNC -> position path ahead of the loggers on its core. Priority below the
+        controller's; reset on fork, so the logger child runs SCHED_OTHER."""
+        if self.cfg.mode != "realtime" or self.cfg.rt == "off":
+            return {"sched_fifo": f"not requested (mode {self.cfg.mode}, rt {self.cfg.rt})"}
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(DRIVE_FIFO_PRIORITY))
+            return {"sched_fifo": DRIVE_FIFO_PRIORITY}
+        except (AttributeError, OSError) as e:
+            return {"sched_fifo": f"refused: {e}"}
 
     def _metadata(self) -> dict:
         cfg = self.cfg
@@ -737,7 +759,10 @@ class DriveNode:
         turnaround = sent - t_event_ns
         self.turnaround_ns.append(turnaround)
         self.plant.finish_row()  # xi_x of the truth row, after the frame is out
-        if fresh_status:
+        # drive_status (the measured round trip, the applied voltage) at the heartbeat rate,
+        # not every cycle: a frame costs the drive ~50 us of CPU and 10 % of the bus at 1 kHz,
+        # and the per-cycle figures are in the drive's /drive/link log anyway
+        if fresh_status and self.cycles % self._status_every == 0:
             self._status_counter = (self._status_counter + 1) & 0xF
             self._send("drive_status", counter=self._status_counter, answers_counter=self._applied_counter,
                        flags=self.flags, applied_voltage_v=float(self.plant.u[0]),
@@ -844,6 +869,7 @@ class DriveNode:
         return {
             "node": "drive",
             "exit_reason": self.exit_reason or self._stop_reason or "",
+            "rt_granted": getattr(self, "rt_granted", {}),
             "final_state": self.state.name,
             "config": {**{k: v for k, v in asdict(cfg).items()}, "x0": list(cfg.x0)},
             "cycles": self.cycles,

@@ -282,11 +282,13 @@ def test_lockstep_session_reproduces_direct_integration(drive):
     link = log["/drive/link"]
     assert len(link) == n + 1 and np.all(link["rtt_ns"][1:] > 0)
     assert summary["exit_reason"] == "stop requested" and summary["cycles"] == n + 1
-    assert summary["frames_tx"]["position"] == n + 1 and summary["frames_tx"]["drive_status"] == n
+    # drive_status goes out at the heartbeat rate: every rate/10 = 100 cycles here
+    assert summary["frames_tx"]["position"] == n + 1 and summary["frames_tx"]["drive_status"] == n // 100
     assert summary["frames_rx"]["voltage_cmd"] == n
     assert summary["rtt_us"]["n"] == n and 0 < summary["rtt_us"]["p50"] <= summary["rtt_us"]["max"]
-    # bus load over the simulated time: per period one position (8), status (7), command (5)
-    expected = (frame_bits(8) + frame_bits(7) + frame_bits(5)) * 1000 / 1e6 * 100
+    # bus load over the simulated time: per period one position (8) and one command (5),
+    # a status (7) every 100 periods
+    expected = (frame_bits(8) + frame_bits(7) / 100 + frame_bits(5)) * 1000 / 1e6 * 100
     assert summary["bus_load_pct"] == pytest.approx(expected, rel=0.05)
     assert summary["watchdog_trips"] == 0 and summary["link"]["bad_frames"] == 0
     assert [e["to"] for e in log.events if e["kind"] == "state"] == ["IDLE", "RUNNING", "STOPPED"]

@@ -87,7 +87,8 @@ def wait_for_heartbeats(bus: str, session: Session, timeout_s: float) -> dict[st
 
     seen: dict[str, float] = {}
     t0 = time.monotonic()
-    with open_link(bus, node_id=3, own_ids=set()) as link:
+    # listen only: the controller's node id with no own ids, so nothing is filtered out
+    with open_link(bus, node_id=2, own_ids=set()) as link:
         while time.monotonic() - t0 < timeout_s and len(seen) < 2:
             for name in ("drive", "controller"):
                 if not session.alive(name):
@@ -140,6 +141,10 @@ def run(args: argparse.Namespace) -> int:
                   "--substeps", str(args.substeps), "--log", str(out / "drive.mcap"),
                   "--summary", str(out / "drive.json"), "--u-limit", f"{gf.u_max_v:g}",
                   "--max-seconds", f"{args.duration * 20 + 120:g}"]
+    ncpu = os.cpu_count() or 1
+    if ncpu >= 2:
+        # keep the drive off the controller's core (the controller pins itself to the last one)
+        drive_argv += ["--cpu", ",".join(str(c) for c in range(ncpu - 1))]
     if args.no_xi_x:
         drive_argv.append("--no-xi-x")
     if args.no_xi_y:
@@ -157,6 +162,9 @@ def run(args: argparse.Namespace) -> int:
         ctrl_argv += ["--setpoint", args.setpoint]
     if args.rt:
         ctrl_argv += ["--rt", args.rt]
+    # a session's outputs are its own: stale files of an earlier run must not be reported
+    for name in ("controller.mcap", "drive.mcap", "controller.json", "drive.json", "report.json", "report.md"):
+        (out / name).unlink(missing_ok=True)
     session = Session(out)
     stopped_by_user = {"flag": False}
 

@@ -91,12 +91,20 @@ def control_section(ctrl_log, drive_log, x_ref_per_m=None) -> dict:
     ctrl = ctrl_log.get("/controller") if ctrl_log is not None else None
     if truth is None or ctrl is None or len(truth) < 2 or len(ctrl) < 2:
         return {}
-    n = min(len(truth), len(ctrl))
-    t = truth["t_s"][:n] - truth["t_s"][0]
-    x = truth["x"][:n]
-    xhat = ctrl["xhat"][:n]
-    u = truth["u"][:n]
-    sigma = ctrl["sigma"][:n].reshape(n, -1)
+    # match on the plant's sample times: in real time the drive may skip a SYNC and the
+    # controller a deadline, so row k of one log is not row k of the other
+    tt = truth["t_s"] - truth["t_s"][0]
+    tc = ctrl["t_s"] - ctrl["t_s"][0]
+    idx = np.clip(np.searchsorted(tc, tt - 1e-9), 0, len(tc) - 1)
+    prev = np.clip(idx - 1, 0, len(tc) - 1)
+    idx = np.where(np.abs(tc[prev] - tt) < np.abs(tc[idx] - tt), prev, idx)
+    keep = np.abs(tc[idx] - tt) <= 0.5 * (tt[1] - tt[0] if len(tt) > 1 else 1.0) + 1e-9
+    t = tt[keep]
+    x = truth["x"][keep]
+    u = truth["u"][keep]
+    xhat = ctrl["xhat"][idx[keep]]
+    sigma = ctrl["sigma"][idx[keep]].reshape(int(keep.sum()), -1)
+    n = int(keep.sum())
     m = control_metrics(t, x, xhat, u, sigma)
     m["samples"] = int(n)
     return m

@@ -87,6 +87,19 @@ def run(args: argparse.Namespace) -> int:
     trajs = simulate_sampled([gfs[m] for m in order], duration_s=args.duration, substeps=args.substeps,
                              switching=sw, progress=not args.quiet, disturbances=dist)
     elapsed = time.perf_counter() - t0
+    extra = {}
+    if args.extra_gains:
+        try:
+            egs = [load_gain_file(p, expected_rate_hz=args.rate) for p in args.extra_gains]
+        except GainFileError as exc:
+            print(f"dsmc study: {exc}")
+            return 2
+        etr = simulate_sampled(egs, duration_s=args.duration, substeps=args.substeps,
+                               switching=[args.switching if g.method in ("aem-dsmc",) else "sign" for g in egs],
+                               progress=not args.quiet, disturbances=dist)
+        for g, tr in zip(egs, etr):
+            extra[Path(g.path).name] = {"method": g.method, **control_metrics(tr.t_s, tr.x, tr.xhat, tr.u_v, tr.sigma,
+                                                                             tr.switch_width)}
     results = {}
     for m, tr in zip(order, trajs):
         results[m] = control_metrics(tr.t_s, tr.x, tr.xhat, tr.u_v, tr.sigma, tr.switch_width)
@@ -98,6 +111,13 @@ def run(args: argparse.Namespace) -> int:
     print(markdown_table(results, f"Sampled data at {args.rate:g} Hz, plant RK4 at {args.rate * args.substeps:g} Hz "
                          f"(sign law: {args.switching} for Method 3)"))
     print(f"\nsampled-data study: {elapsed:.1f} s for {len(order)} methods x {args.duration:g} s")
+    if extra:
+        doc["extra_gains"] = extra
+        print("\n### Other gain files, same run settings\n")
+        print("| file | method | ISE | IAE | ITAE | ITSE | energy V^2 s | chattering V/s |\n|---|---|---|---|---|---|---|---|")
+        for name, r in extra.items():
+            print(f"| {name} | {r['method']} | {r['ISE']:.4g} | {r['IAE']:.4g} | {r['ITAE']:.4g} | {r['ITSE']:.4g} "
+                  f"| {r['energy']:.4g} | {r['chattering']:.4g} |")
     if args.projected_too and args.switching != "projected":
         t1 = time.perf_counter()
         tp = simulate_sampled([gfs["aem-dsmc"]], duration_s=args.duration, substeps=args.substeps,
@@ -155,6 +175,8 @@ def register(ap: argparse.ArgumentParser) -> None:
                     help="also integrate the continuous closed loop by RK4 (the paper's setting; slow)")
     ap.add_argument("--continuous-step", type=float, default=1e-4, help="RK4 step of --continuous, s (default 1e-4)")
     ap.add_argument("--sweep-rates", default="", help="comma-separated rates (Hz) for energy against the rate")
+    ap.add_argument("--extra-gains", action="append", default=[], metavar="FILE",
+                    help="also run this gain file (any method, same rate) and report it beside the paper's")
     ap.add_argument("--no-xi-x", action="store_true", help="switch the unmodelled dynamics (27) off")
     ap.add_argument("--no-xi-y", action="store_true", help="switch the output disturbance (28) off")
     ap.add_argument("--xi-x-scale", type=float, default=1.0, help="scale of (27) (default 1)")

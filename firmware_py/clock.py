@@ -1,0 +1,84 @@
+"""Absolute deadlines on the monotonic nanosecond clock: sleep to a margin, then spin.
+
+Why both: on this VM `time.sleep` wakes 86-162 us late (50 us timer slack, more under load),
+so a loop that only sleeps has a lateness floor of ~100 us; a loop that only spins burns the
+whole core and, under SCHED_FIFO, trips the kernel's RT throttling (~50 ms stalls each
+second). Sleeping to `spin_ns` before the deadline and spinning the rest gives the spin
+loop's lateness at the cost of `spin_ns` of CPU per period.
+
+All times are integers in ns of `time.monotonic_ns()`; lateness = wake-up time minus the
+absolute deadline (never relative to the previous tick, so errors do not accumulate).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+now_ns = time.monotonic_ns
+
+__all__ = ["now_ns", "sleep_until", "spin_until", "measure_spin_baseline", "percentiles_us"]
+
+
+def spin_until(deadline_ns: int) -> int:
+    """Busy-wait until `deadline_ns` (monotonic ns); returns the wake-up time, ns."""
+    clock = now_ns
+    t = clock()
+    while t < deadline_ns:
+        t = clock()
+    return t
+
+
+def sleep_until(deadline_ns: int, spin_ns: int, on_wake=None) -> int:
+    """Sleep until `spin_ns` before `deadline_ns`, then spin to it; returns the wake-up time
+    (monotonic ns, >= deadline_ns). `spin_ns` 0 means sleep only (the wake-up is then as late
+    as the OS makes it, and the deadline may have passed by more than the timer slack).
+    `on_wake()`, if given, runs once when the sleep ends, before the spin (the node drains the
+    bus there: after a sleep the vCPU's first socket calls are slow on this VM)."""
+    clock = now_ns
+    remaining = deadline_ns - spin_ns - clock()
+    if remaining > 0:
+        time.sleep(remaining * 1e-9)
+        if on_wake is not None:
+            on_wake()
+    t = clock()
+    while t < deadline_ns:
+        t = clock()
+    return t
+
+
+def measure_spin_baseline(rate_hz: float, ticks: int) -> np.ndarray:
+    """Wake-up lateness (ns, int64 array of `ticks`) of a bare spin loop on absolute deadlines
+    at `rate_hz`: the floor a Python loop on this machine can reach right now, against which
+    the node's lateness is judged in the same run. Missed deadlines are skipped, as in the node.
+
+    :raises ValueError: if rate_hz <= 0 or ticks < 1.
+    """
+    if not rate_hz > 0 or ticks < 1:
+        raise ValueError(f"measure_spin_baseline: rate_hz {rate_hz} must be > 0 and ticks {ticks} >= 1")
+    h = int(round(1e9 / rate_hz))
+    out = np.zeros(int(ticks), np.int64)
+    clock = now_ns
+    t0 = clock() + h
+    k = 0
+    for i in range(int(ticks)):
+        d = t0 + k * h
+        t = clock()
+        while t < d:
+            t = clock()
+        out[i] = t - d
+        k += 1
+        if t >= t0 + k * h:  # stalled past the next deadline: skip, never catch up
+            k = (t - t0) // h + 1
+    return out
+
+
+def percentiles_us(values_ns) -> dict:
+    """p50/p99/p999/max (and mean) in microseconds of an array of ns; empty -> zeros."""
+    a = np.asarray(values_ns, dtype=np.float64)
+    if a.size == 0:
+        return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0, "mean": 0.0, "n": 0}
+    p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
+    return {"p50": round(float(p50) / 1e3, 3), "p99": round(float(p99) / 1e3, 3),
+            "p999": round(float(p999) / 1e3, 3), "max": round(float(a.max()) / 1e3, 3),
+            "mean": round(float(a.mean()) / 1e3, 3), "n": int(a.size)}

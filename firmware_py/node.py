@@ -1,0 +1,893 @@
+"""The controller node: gain file -> kernel, supervisor, fixed-rate loop over CAN, MCAP logs.
+
+Real-time tick k (docs/hil.md "Real time"), deadlines d_k = t0 + k h of `time.monotonic_ns`:
+
+    sleep to d_k - spin, drain (outside the tick), spin to d_k    lateness = wake - d_k
+    send SYNC (sync_count = k mod 256)
+    poll (non-blocking drain) until this SYNC's position has arrived or d_k + phase passes
+                                             (the sync window; phase default 0.4 h)
+    take the newest POSITION                 fresh if it arrived after this
+                                             SYNC went out, else stale (counted; the kernel
+                                             then steps on the newest y it has); drive
+                                             heartbeats update the supervisor
+    supervisor watchdogs                     -> SAFE / STOPPED (the 50 ms position watchdog
+                                             counts any new position, fresh or one tick late:
+                                             at 5 kHz the round trip exceeds the phase)
+    RUNNING: r(t_k) -> kernel, step(y), send VOLTAGE_CMD(answers_counter, ENABLE, u)
+    SAFE:    send VOLTAGE_CMD(0 V, no ENABLE)
+    log hand-off: /timing and /controller rows into shared-memory rings (ring.write)
+    every rate/10 ticks: CONTROLLER_HEARTBEAT
+    end of tick; if it ended after d_(k+1), the missed deadlines are skipped (counted in
+    `overruns`, the tick's `overrun` field = deadlines skipped), never caught up.
+
+Timing record per tick (/timing): t_ns wake-up time, deadline_ns d_k, lateness_ns, exec_ns =
+the tick's work (SYNC send + everything from the drain to the end of the tick; the deliberate
+phase wait is excluded), io_ns = time inside bus calls (SYNC, drain, command, heartbeat),
+overrun (deadlines skipped after this tick), meas_age_ns = step time minus the arrival time
+of the position used (kernel receive time stamp; -1 before the first position).
+Controller record (/controller): t_s = (k - k_first) h, the deadline of this tick counted
+from the first step (the sample instant t_k of the contract, t = 0 as the drive's; skipped
+deadlines leave gaps, they do not shift time), y used, xhat the estimate for t_k used by this step, u the
+command computed (applied by the drive from t_(k+1)), u_dot = (u_k - u_(k-1)) / h, sigma[0].
+
+Lockstep: on each POSITION (counter c_k) step and send VOLTAGE_CMD answering c_k; no SYNC; the
+tick is triggered by the frame, `deadline_ns` is its arrival, lateness is receive-to-wake.
+
+Bus I/O dominates the tick (python-can udp_multicast: ~20-80 us per send, ~26 us per frame
+received; kernel step + log hand-off ~13 us), so the node attaches a kernel BPF filter to its
+socket that drops its own echoes and DRIVE_STATUS (`install_echo_filter`): only POSITION and
+DRIVE_HEARTBEAT (and anything malformed, to be counted) reach python-can.
+
+Real-time measures (firmware_py/rt.py) are applied before the logger is spawned; SCHED_FIFO
+is reset on fork and the logger is moved off the loop's core. The same-run spin baseline is
+measured under SCHED_OTHER before the session. Exit codes: 0 done (duration or signal), 2 bad
+input (raised before `run`), 3 ended in a fault (SAFE, no drive, never RUNNING).
+
+Summaries are computed from the same per-tick rows that go to /timing (`timing_summary`
+works on a /timing array read back from the MCAP file just as well).
+"""
+from __future__ import annotations
+
+import gc
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from firmware_py import clock, rt
+from firmware_py.gainfile import GainFile, load_gain_file
+from firmware_py.kernels import make_kernel
+from firmware_py.link import Link, open_link, parse_bus_spec
+from firmware_py.logring import CONTROLLER_FIELDS, TIMING_FIELDS, EventRing, Ring
+from firmware_py.protocol import (CONTROLLER_HEARTBEAT, DRIVE_HEARTBEAT, DRIVE_STATE_REQUEST, DRIVE_STATUS,
+                                  POSITION, PROTOCOL, SYNC, VOLTAGE_CMD, ControllerFlags, ControllerState,
+                                  DriveStateRequest, VoltageFlags)
+from firmware_py.scenario import Profile, constant, load_scenario, parse_setpoint
+from firmware_py.supervisor import Supervisor
+
+S = ControllerState
+NODE_ID = 2
+HEARTBEAT_HZ = 10
+DEFAULT_PHASE_FRACTION = 0.4
+"""the sync window, as a fraction of the period: the longest the tick waits for this SYNC's position"""
+DEFAULT_SPIN_US = 200.0
+EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
+
+
+class ConfigError(ValueError):
+    """A bad option or input file; one line, naming it (exit code 2)."""
+
+
+@dataclass
+class NodeConfig:
+    """Options of the node (see `python -m firmware_py --help`); times in s, rates in Hz."""
+
+    bus: str
+    gains: str
+    rate_hz: float | None = None  # None: the gain file's rate
+    mode: str = "realtime"  # realtime | lockstep
+    duration_s: float | None = None  # None: the scenario's, else until a signal
+    switching: str = "sign"
+    phase_us: float | None = None  # None: DEFAULT_PHASE_FRACTION * h
+    spin_us: float | None = None  # None: max(200 us, h/4), at most h
+    log: str | None = None
+    summary: str | None = None
+    scenario: str | None = None
+    setpoint: str | None = None
+    rt: str = "auto"
+    cpu: int | None = None
+    baseline_s: float = 1.0  # bare spin-loop baseline measured before the session
+    wait_drive_s: float = 10.0
+    arm_timeout_s: float = 2.0
+    heartbeat_timeout_ms: float = 500.0
+    position_timeout_ms: float | None = None  # None: 50 ms real time, 1000 ms lockstep
+    safe_hold_ms: float = 100.0
+    extra_metadata: dict = field(default_factory=dict)
+
+
+_SO_ATTACH_FILTER = 26
+_BPF_LDB_ABS, _BPF_JEQ, _BPF_JGE, _BPF_RET = 0x30, 0x15, 0x35, 0x06
+
+
+def _echo_filter_program(own_ids) -> list[tuple[int, int, int, int]]:
+    """Classic BPF: drop a python-can udp_multicast datagram whose arbitration id is one of
+    `own_ids`, accept everything else (and anything not laid out as expected).
+
+    python-can packs a frame as a msgpack map of 11 entries whose first two are "timestamp"
+    (a float64) and "arbitration_id", so the id starts at payload byte 35: a positive fixint
+    (< 128) or 0xcc + one byte (128..255). The filter sees the UDP header first (8 bytes).
+    """
+    base = 8
+    small = sorted(i for i in own_ids if i < 128)
+    big = sorted(i for i in own_ids if 128 <= i < 256)
+    # layout: 0..6 checks, then the small-id compares, ACCEPT, big branch, ACCEPT, DROP
+    n_small, n_big = len(small), len(big)
+    i_acc1 = 7 + n_small
+    i_big = i_acc1 + 1
+    i_acc2 = i_big + 1 + n_big
+    i_drop = i_acc2 + 1
+    prog = []
+
+    def emit(code, jt, jf, k):
+        prog.append((code, jt, jf, k))
+
+    def to(target):
+        return target - len(prog) - 1
+
+    emit(_BPF_LDB_ABS, 0, 0, base + 0)
+    emit(_BPF_JEQ, 0, to(i_acc1), 0x8B)  # a map of 11 entries
+    emit(_BPF_LDB_ABS, 0, 0, base + 11)
+    emit(_BPF_JEQ, 0, to(i_acc1), 0xCB)  # the timestamp is a float64
+    emit(_BPF_LDB_ABS, 0, 0, base + 35)
+    emit(_BPF_JEQ, to(i_big), 0, 0xCC)
+    emit(_BPF_JGE, to(i_acc1), 0, 0x80)
+    for i in small:
+        emit(_BPF_JEQ, to(i_drop), 0, i)
+    emit(_BPF_RET, 0, 0, 0xFFFFFFFF)
+    emit(_BPF_LDB_ABS, 0, 0, base + 36)
+    for i in big:
+        emit(_BPF_JEQ, to(i_drop), 0, i)
+    emit(_BPF_RET, 0, 0, 0xFFFFFFFF)
+    emit(_BPF_RET, 0, 0, 0)
+    assert len(prog) == i_drop + 1
+    return prog
+
+
+def install_echo_filter(link: Link, also_drop=()) -> str:
+    """Make the kernel drop this node's own frames on a udp_multicast bus, as SocketCAN does
+    by default (CAN_RAW_RECV_OWN_MSGS off), and the ids in `also_drop`, as a CAN controller's
+    acceptance filter would. Each frame received costs ~26 us of python-can recv inside the
+    tick (python-can's msgpack decoding and Message construction): the own SYNC and command
+    echoes and the drive's DRIVE_STATUS would be three per tick. The Link's own-id filter stays
+    as the second line. Returns what was done (for the session log); never raises.
+    """
+    import ctypes
+    import socket
+    import struct
+    from firmware_py.link import _udp_socket
+    sock = _udp_socket(link.bus)
+    if sock is None:
+        return "not a udp_multicast bus: nothing to do"
+    try:
+        ids = set(link.own_ids) | set(also_drop)
+        prog = _echo_filter_program(ids)
+        raw = b"".join(struct.pack("HBBI", *ins) for ins in prog)
+        buf = ctypes.create_string_buffer(raw, len(raw))
+        fprog = struct.pack("HL", len(prog), ctypes.addressof(buf))
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)  # the kernel copies it
+    except (OSError, struct.error, ValueError) as e:
+        return f"refused: {e}"
+    return (f"kernel BPF filter drops own ids {sorted(link.own_ids)} and acceptance-filters "
+            f"{sorted(set(also_drop))}")
+
+
+def _pow2_at_least(n: int) -> int:
+    return 1 << max(1, int(n) - 1).bit_length()
+
+
+class Node:
+    """One controller session. `Node(cfg)` loads and validates everything (raises
+    ConfigError / GainFileError), `run()` runs it and returns the exit code."""
+
+    def __init__(self, cfg: NodeConfig):
+        self.cfg = cfg
+        if cfg.mode not in ("realtime", "lockstep"):
+            raise ConfigError(f"--mode {cfg.mode!r}: valid: realtime, lockstep")
+        if cfg.rt not in ("auto", "off"):
+            raise ConfigError(f"--rt {cfg.rt!r}: valid: auto, off")
+        if cfg.rate_hz is not None and not (cfg.rate_hz > 0 and math.isfinite(cfg.rate_hz)):
+            raise ConfigError(f"--rate {cfg.rate_hz}: must be a positive number of Hz")
+        if cfg.duration_s is not None and not (cfg.duration_s > 0 and math.isfinite(cfg.duration_s)):
+            raise ConfigError(f"--duration {cfg.duration_s}: must be a positive number of seconds")
+        try:
+            self.bus_spec = str(parse_bus_spec(cfg.bus))
+        except ValueError as e:
+            raise ConfigError(f"--bus: {e}") from None
+        self.gf: GainFile = load_gain_file(cfg.gains, expected_rate_hz=cfg.rate_hz)
+        self.rate_hz = self.gf.rate_hz
+        self.h_ns = int(round(1e9 / self.rate_hz))
+        try:
+            self.kernel = make_kernel(self.gf, switching=cfg.switching)
+        except ValueError as e:
+            raise ConfigError(f"--switching: {e}") from None
+        h_us = self.h_ns / 1e3
+        if cfg.phase_us is None:
+            phase_us = DEFAULT_PHASE_FRACTION * h_us
+        else:
+            phase_us = cfg.phase_us
+            if not 0 <= phase_us < h_us / 2:
+                raise ConfigError(f"--phase-us {phase_us:g}: must be >= 0 and < h/2 = {h_us / 2:g} us at {self.rate_hz:g} Hz")
+        # default margin: 300 us, or h/4 at low rates: after a long sleep the vCPU of this VM
+        # can take more than 300 us to run again when the host is busy
+        spin_us = max(DEFAULT_SPIN_US, h_us / 4) if cfg.spin_us is None else cfg.spin_us
+        if not spin_us >= 0:
+            raise ConfigError(f"--spin-us {spin_us:g}: must be >= 0")
+        self.phase_ns = int(phase_us * 1e3)
+        self.spin_ns = int(min(spin_us, h_us) * 1e3)
+        self.duration_s = cfg.duration_s
+        self.profile: Profile = constant(0.0)
+        if cfg.scenario and cfg.setpoint:
+            raise ConfigError("--scenario and --setpoint: give one of them")
+        if cfg.scenario:
+            sc = load_scenario(cfg.scenario)
+            self.profile = sc.profile
+            if self.duration_s is None:
+                self.duration_s = sc.duration_s
+        elif cfg.setpoint:
+            self.profile = parse_setpoint(cfg.setpoint)
+        if cfg.cpu is not None:
+            try:
+                allowed = os.sched_getaffinity(0)
+            except AttributeError:
+                allowed = set(range(os.cpu_count() or 1))
+            if cfg.cpu not in allowed:
+                raise ConfigError(f"--cpu {cfg.cpu}: not one of this process's CPUs {sorted(allowed)}")
+        pos_ms = cfg.position_timeout_ms if cfg.position_timeout_ms is not None else (
+            50.0 if cfg.mode == "realtime" else 1000.0)
+        self.sup = Supervisor(self._queue_event, heartbeat_timeout_ns=int(cfg.heartbeat_timeout_ms * 1e6),
+                              position_timeout_ns=int(pos_ms * 1e6), safe_hold_ns=int(cfg.safe_hold_ms * 1e6))
+        self._pending_events: list = []
+        self._stop_request = ""
+        self.exit_reason = ""
+        self.rt_info: dict = {}
+        self.baseline_ns = np.zeros(0, np.int64)
+        # measurement state, written by the frame sink
+        self._y = np.zeros(2)
+        self._pos_counter = 0
+        self._pos_arrival_ns = -1
+        self._pos_new = False
+        self._have_pos = False
+        self._drive_flags = 0
+        self._drive_rtt_us = -1
+        self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
+        # counters
+        self.overruns = 0
+        self.stale = 0
+        self.fresh = 0
+        self.ticks = 0
+        self.steps = 0
+        self.stalls_logged = 0
+        self.link: Link | None = None
+        self.logger = None
+        self.rings: list[Ring] = []
+
+    # ------------------------------------------------------------------ events
+    def _queue_event(self, t_ns: int, kind: str, text: str = "", **fields: Any) -> None:
+        # called from inside a tick: only queue; written to the ring after the tick ends
+        self._pending_events.append((t_ns, kind, text, fields))
+
+    def _flush_events(self) -> None:
+        if not self._pending_events:
+            return
+        pend, self._pending_events = self._pending_events, []
+        if self.events is not None:
+            for t_ns, kind, text, fields in pend:
+                self.events.emit(t_ns, kind, text, **fields)
+
+    def event(self, kind: str, text: str = "", **fields: Any) -> None:
+        """Emit now (outside ticks only)."""
+        self._queue_event(time.monotonic_ns(), kind, text, **fields)
+        self._flush_events()
+
+    # ------------------------------------------------------------------ frames
+    def _on_frame(self, d) -> None:
+        f = d.frame
+        if f is POSITION:
+            v = d.values
+            y = self._y
+            y[0] = v["y1_m"]
+            y[1] = v["y2_m"]
+            self._pos_counter = d.counter
+            ts = d.timestamp
+            # the kernel's receive time stamp (CLOCK_REALTIME) moved to the monotonic clock;
+            # Link.rx_ns is the drain time, which says nothing about when the frame came in
+            self._pos_arrival_ns = int(ts * 1e9) - self._wall_offset_ns if ts > 0.0 else d.rx_ns
+            self._pos_new = True
+        elif f is DRIVE_HEARTBEAT:
+            v = d.values
+            self._drive_flags = v["flags"]
+            self.sup.on_drive_heartbeat(v["state"], d.rx_ns)
+        elif f is DRIVE_STATUS:
+            self._drive_rtt_us = d.values["rtt_us"]
+
+    # ------------------------------------------------------------------ setup
+    def _metadata(self) -> dict:
+        gf = self.gf
+        cert = {k: v for k, v in gf.certificate.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
+        import can
+        import mcap
+        try:
+            from importlib.metadata import version
+            mcap_v = version("mcap")
+        except Exception:
+            mcap_v = getattr(mcap, "__version__", "?")
+        return {
+            "role": "controller", "node_id": NODE_ID, "gains_path": os.path.abspath(gf.path),
+            "gains_sha256": gf.sha256, "method": gf.method, "certificate": cert,
+            "switching": self.cfg.switching, "bus": self.bus_spec, "rate_hz": self.rate_hz,
+            "h_s": gf.h, "mode": self.cfg.mode, "phase_us": self.phase_ns / 1e3, "spin_us": self.spin_ns / 1e3,
+            "u_max_v": gf.u_max_v, "duration_s": self.duration_s, "setpoint": self.profile.describe(),
+            "rt": self.rt_info, "t0_ns_clock": "time.monotonic_ns",
+            "versions": {"python": sys.version.split()[0], "numpy": np.__version__, "python-can": can.__version__,
+                         "mcap": mcap_v, "firmware_py": "0.1.0"},
+            **self.cfg.extra_metadata,
+        }
+
+    def _setup_logs(self) -> None:
+        cap = _pow2_at_least(max(16384, int(self.rate_hz * 6)))
+        self.timing_ring = Ring.create("/timing", TIMING_FIELDS, cap)
+        self.ctrl_ring = Ring.create("/controller", CONTROLLER_FIELDS, cap)
+        self.events = EventRing.create("/events", capacity=4096)
+        self.rings = [self.timing_ring, self.ctrl_ring, self.events]
+        self.trec = self.timing_ring.record()
+        self.crec = self.ctrl_ring.record()
+        # in-process copy of every /timing row, for the summary (chunks of 64k rows)
+        self._hist_chunks: list[np.ndarray] = [np.zeros((65536, self.timing_ring.width), np.int64)]
+        self._hist_n = 0
+        self._log_enabled = self.cfg.log is not None
+        if self._log_enabled:
+            from firmware_py.mcaplog import LoggerProcess
+            self.logger = LoggerProcess(self.cfg.log, self.rings, self._metadata()).start()
+            self._unpin_logger()
+
+    def _unpin_logger(self) -> None:
+        """The logger was spawned after the affinity was set: give it the other cores."""
+        pid = self.logger.pid if self.logger else None
+        pinned = self.rt_info.get("granted", {}).get("affinity")
+        if not pid or not pinned:
+            return
+        try:
+            allowed = set(range(os.cpu_count() or 1))
+            others = allowed - set(pinned)
+            os.sched_setaffinity(pid, others or allowed)
+            self.rt_info["logger_affinity"] = sorted(others or allowed)
+        except OSError as e:
+            self.rt_info["logger_affinity"] = f"not changed: {e}"
+
+    def _install_signals(self) -> None:
+        def on_signal(signum, _frame):
+            self._stop_request = signal.Signals(signum).name
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, on_signal)
+
+    # ------------------------------------------------------------------ hot path helpers
+    def _hist_append(self) -> None:
+        n = self._hist_n
+        chunk = self._hist_chunks[-1]
+        i = n - (len(self._hist_chunks) - 1) * 65536
+        if i >= 65536:
+            chunk = np.zeros_like(chunk)  # rare: every 65536 ticks
+            self._hist_chunks.append(chunk)
+            i = 0
+        chunk[i] = self.trec.words
+        self._hist_n = n + 1
+
+    def timing_rows(self) -> np.ndarray:
+        """Every /timing row of the session so far, as the structured dtype of /timing."""
+        if self._hist_n == 0:
+            return np.zeros(0, self.timing_ring.spec.dtype)
+        allr = np.concatenate(self._hist_chunks)[: self._hist_n]
+        return np.ascontiguousarray(allr).view(self.timing_ring.spec.dtype).reshape(-1)
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        cfg = self.cfg
+        self._install_signals()
+        self._cpu_start = _cpu_times()
+        self.rt_info = rt.apply_rt(cfg.rt, cpu=cfg.cpu, period_ns=self.h_ns, spin_ns=self.spin_ns,
+                                   phase_ns=self.phase_ns if cfg.mode == "realtime" else 0)
+        if cfg.mode == "lockstep":
+            self.rt_info.setdefault("notes", []).append("lockstep: deadlines do not apply")
+        self.events = None
+        code = EXIT_OK
+        try:
+            self._setup_logs()
+            self.event("note", "controller booting", rt=self.rt_info)
+            self.link = open_link(self.bus_spec, NODE_ID)
+            # DRIVE_STATUS (the drive's applied voltage and round trip) is for the drive's own
+            # log and for candump: the controller does not act on it, so it does not take it in
+            self.rt_info["echo_filter"] = install_echo_filter(
+                self.link, also_drop=(PROTOCOL.arbitration_id(DRIVE_STATUS),))
+            self.event("note", "link open", bus=self.bus_spec, echo_filter=self.rt_info["echo_filter"])
+            if cfg.baseline_s > 0 and cfg.mode == "realtime":
+                # under SCHED_OTHER: a bare spin loop under SCHED_FIFO would be RT-throttled
+                fifo = "sched_fifo" in self.rt_info["granted"]
+                if fifo:
+                    rt.set_fifo(False)
+                self.baseline_ns = clock.measure_spin_baseline(self.rate_hz, max(100, int(cfg.baseline_s * self.rate_hz)))
+                if fifo:
+                    rt.set_fifo(True)
+                self.event("baseline", "bare spin loop, same run", rate_hz=self.rate_hz,
+                           lateness_us=clock.percentiles_us(self.baseline_ns))
+            self.kernel.reset()
+            # before the drive is asked to run: a first collection costs 6-60 ms here, and the
+            # drive's 50 ms watchdog starts when it enters RUNNING
+            rt.freeze_gc()
+            self.sup.booted(time.monotonic_ns())
+            self._flush_events()
+            if self._wait_for_drive():
+                if cfg.mode == "realtime":
+                    self._loop_realtime()
+                else:
+                    self._loop_lockstep()
+            code = self._shutdown()
+        except BaseException:
+            self._emergency_stop()
+            raise
+        finally:
+            self._close()
+        return code
+
+    def _send_request(self, state: DriveStateRequest) -> None:
+        self.link.send_frame(DRIVE_STATE_REQUEST, requested_state=state)
+
+    def _send_heartbeat(self, tet_ns: int = 0) -> None:
+        flags = 0
+        if self.stale and self.steps and self._last_stale:
+            flags |= ControllerFlags.MEASUREMENT_STALE
+        if self._last_overrun:
+            flags |= ControllerFlags.OVERRUN
+        if self.cfg.mode == "lockstep":
+            flags |= ControllerFlags.LOCKSTEP
+        st = self.link.stats
+        if st.crc_errors:
+            flags |= ControllerFlags.CRC_ERROR
+        if st.bad_length or st.unknown_id or st.out_of_range:
+            flags |= ControllerFlags.BAD_FRAME_SEEN
+        if st.counter_jumps:
+            flags |= ControllerFlags.COUNTER_JUMP
+        ov = self.overruns
+        tet = tet_ns // 1000
+        self.link.send_frame(CONTROLLER_HEARTBEAT, state=self.sup.state, flags=int(flags),
+                             overruns=ov if ov < 65535 else 65535, tet_us=tet if tet < 65535 else 65535)
+
+    _last_stale = False
+    _last_overrun = False
+
+    def _wait_for_drive(self) -> bool:
+        """WAITING_FOR_DRIVE at 10 Hz heartbeats until the drive's heartbeat; then ARMED and
+        RUNNING requested. False if stopped before (signal, timeout)."""
+        sup, link = self.sup, self.link
+        t_end = time.monotonic_ns() + int(self.cfg.wait_drive_s * 1e9)
+        next_hb = 0
+        while sup.state == S.WAITING_FOR_DRIVE:
+            now = time.monotonic_ns()
+            if self._stop_request:
+                sup.stop(now, "signal " + self._stop_request + " while waiting for the drive")
+                self.exit_reason = "signal " + self._stop_request
+                break
+            if now > t_end:
+                sup.stop(now, f"no drive heartbeat within {self.cfg.wait_drive_s:g} s")
+                self.exit_reason = "drive not found"
+                break
+            if now >= next_hb:
+                self._send_heartbeat()
+                next_hb = now + 100_000_000
+            d = link.recv(min(0.1, max(0.0, (next_hb - time.monotonic_ns()) / 1e9)))
+            if d is not None:
+                self._on_frame(d)
+                link.drain(self._on_frame)
+            self._flush_events()
+        self._flush_events()
+        if sup.state != S.ARMED:
+            return False
+        self._send_request(DriveStateRequest.RUNNING)
+        return True
+
+    # ------------------------------------------------------------------ real time
+    def _loop_realtime(self) -> None:
+        cfg = self.cfg
+        sup, link, kernel = self.sup, self.link, self.kernel
+        h, phase, spin = self.h_ns, self.phase_ns, self.spin_ns
+        hf = self.gf.h
+        clockf = time.monotonic_ns
+        sleep_until = clock.sleep_until
+        send = link.send_frame
+        drain = link.drain
+        sink = self._on_frame
+        profile = self.profile
+        y = self._y
+        u = kernel.u
+        sigma = kernel.sigma
+        n_s = kernel.n_s
+        xhat = kernel.xhat
+        estimate = kernel.estimate
+        set_ref = kernel.set_reference
+        step = kernel.step
+        tw = self.trec.words
+        tring, cring = self.timing_ring, self.ctrl_ring
+        trow, crow = self.trec.row, self.crec.row
+        c_t, c_y, c_x = self.crec["t_s"], self.crec["y"], self.crec["xhat"]
+        c_u, c_ud, c_s = self.crec["u"], self.crec["u_dot"], self.crec["sigma"]
+        log_on = self._log_enabled
+        hist = self._hist_append
+        hb_every = max(1, int(round(self.rate_hz / HEARTBEAT_HZ)))
+        enable = VoltageFlags.ENABLE
+        off = VoltageFlags(0)
+        RUNNING, SAFE, STOPPED, ARMED = S.RUNNING, S.SAFE, S.STOPPED, S.ARMED
+        n_run_max = int(round(self.duration_s * self.rate_hz)) if self.duration_s else -1
+        arm_deadline = clockf() + int(cfg.arm_timeout_s * 1e9)
+        u_prev = 0.0
+        k_run = 0  # steps taken
+        k_first = 0  # deadline index of the first step (t = 0)
+        last_exec = 0
+        rerequest_every = hb_every
+
+        def warm():
+            # before the deadline, outside the tick: takes heartbeats and late positions off
+            # the socket (a late one counts as new, and stale, in the next tick) and wakes up
+            # the receive path after the sleep
+            drain(sink)
+
+        t0 = clockf() + 2 * h
+        sup.entered_running(t0)
+        self.t0_ns = t0
+        k = 0
+        tick = 0
+        while True:
+            d = t0 + k * h
+            wake = sleep_until(d, spin, warm)
+            send(SYNC, sync_count=k & 0xFF)
+            t_a = clockf()
+            # the sync window: poll without blocking until this SYNC's position is in, or
+            # the window (phase) closes; then act on the newest position either way. The
+            # command is latched by the drive and applied at the next SYNC, so computing
+            # early changes nothing in the sampled-data timing and shortens the round trip
+            t_phase = d + phase
+            while True:
+                drain(sink)
+                t_io = clockf()
+                if (self._pos_new and self._pos_arrival_ns >= wake) or t_io >= t_phase:
+                    break
+            t_b = t_io
+            io = t_a - wake
+            if self._pos_new:
+                fresh = self._pos_arrival_ns >= wake
+                sup.on_position(True, t_b)
+                if sup.state == RUNNING:
+                    self._have_pos = True
+                self._pos_new = False
+            else:
+                fresh = False
+            st = sup.poll(t_b)
+            age = -1
+            if st == RUNNING and self._have_pos:
+                if fresh:
+                    self.fresh += 1
+                    self._last_stale = False
+                else:
+                    self.stale += 1
+                    self._last_stale = True
+                if k_run == 0:
+                    k_first = k
+                # sample instant on the deadline grid: after skipped deadlines the set-point
+                # and the logged time follow the wall clock, as the drive's plant does
+                t_k = (k - k_first) * hf
+                set_ref(profile.value(t_k))
+                estimate()
+                np.copyto(c_x, xhat)
+                step(y)
+                t_c = clockf()
+                send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=u.item(0))
+                t_d = clockf()
+                io += t_d - t_c
+                age = t_c - self._pos_arrival_ns
+                uk = u.item(0)
+                c_t[0] = t_k
+                np.copyto(c_y, y)
+                c_u[0] = uk
+                c_ud[0] = (uk - u_prev) / hf
+                c_s[0] = sigma.item(0) if n_s else 0.0
+                u_prev = uk
+                if log_on:
+                    cring.write(crow)
+                k_run += 1
+                self.steps = k_run
+                if k - k_first + 1 >= n_run_max > 0:
+                    sup.stop(t_d, "duration " + str(self.duration_s) + " s reached")
+            elif st == SAFE:
+                t_c = clockf()
+                send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=off, voltage_v=0.0)
+                io += clockf() - t_c
+            elif st == ARMED:
+                if t_b > arm_deadline:
+                    sup.to(SAFE, t_b, "drive did not enter RUNNING within " + str(cfg.arm_timeout_s) + " s")
+                elif tick % rerequest_every == rerequest_every - 1:
+                    t_c = clockf()
+                    self._send_request(DriveStateRequest.RUNNING)
+                    io += clockf() - t_c
+            if tick % hb_every == 0:
+                t_c = clockf()
+                self._send_heartbeat(last_exec)
+                io += clockf() - t_c
+            if self._stop_request and sup.state != STOPPED:
+                sup.stop(clockf(), "signal " + self._stop_request)
+                self.exit_reason = "signal " + self._stop_request
+            end = clockf()
+            exe = (t_a - wake) + (end - t_io)
+            last_exec = exe
+            # overrun policy: skip every deadline already passed, never drift
+            k += 1
+            nd = t0 + k * h
+            skipped = 0
+            if end >= nd:
+                kn = (end - t0) // h + 1
+                skipped = kn - k
+                k = kn
+                self.overruns += skipped
+            self._last_overrun = skipped > 0
+            tw[0] = wake
+            tw[1] = d
+            tw[2] = wake - d
+            tw[3] = exe
+            tw[4] = io
+            tw[5] = skipped
+            tw[6] = age
+            if log_on:
+                tring.write(trow)
+            hist()
+            tick += 1
+            self.ticks = tick
+            # after the tick: rare work (events are JSON) in the slack before the next deadline
+            if self._pending_events:
+                self._flush_events()
+            if wake - d > 5 * h and self.stalls_logged < 100:
+                self.stalls_logged += 1
+                self.event("stall", "woke late", lateness_us=(wake - d) // 1000, k=k)
+            if sup.state == STOPPED:
+                break
+        gc.enable()
+        self.t_end_ns = clockf()
+
+    # ------------------------------------------------------------------ lockstep
+    def _loop_lockstep(self) -> None:
+        cfg = self.cfg
+        sup, link, kernel = self.sup, self.link, self.kernel
+        hf = self.gf.h
+        clockf = time.monotonic_ns
+        send = link.send_frame
+        recv = link.recv
+        profile = self.profile
+        y, u, sigma, n_s, xhat = self._y, kernel.u, kernel.sigma, kernel.n_s, kernel.xhat
+        tw = self.trec.words
+        tring, cring = self.timing_ring, self.ctrl_ring
+        trow, crow = self.trec.row, self.crec.row
+        c_t, c_y, c_x = self.crec["t_s"], self.crec["y"], self.crec["xhat"]
+        c_u, c_ud, c_s = self.crec["u"], self.crec["u_dot"], self.crec["sigma"]
+        log_on = self._log_enabled
+        enable = VoltageFlags.ENABLE
+        n_run_max = int(round(self.duration_s * self.rate_hz)) if self.duration_s else -1
+        arm_deadline = clockf() + int(cfg.arm_timeout_s * 1e9)
+        k_run = 0
+        u_prev = 0.0
+        next_hb = 0
+        next_req = clockf() + 100_000_000
+        self.t0_ns = clockf()
+        sup.entered_running(self.t0_ns)
+        while sup.state != S.STOPPED:
+            now = clockf()
+            if self._stop_request:
+                sup.stop(now, "signal " + self._stop_request)
+                self.exit_reason = "signal " + self._stop_request
+                break
+            if now >= next_hb:
+                self._send_heartbeat(tw[3])
+                next_hb = now + 100_000_000
+            st = sup.state
+            if st == S.ARMED:
+                if now > arm_deadline:
+                    sup.to(S.SAFE, now, f"drive did not enter RUNNING within {cfg.arm_timeout_s} s")
+                elif now >= next_req:
+                    self._send_request(DriveStateRequest.RUNNING)
+                    next_req = now + 100_000_000
+            elif st == S.SAFE:
+                send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=VoltageFlags(0), voltage_v=0.0)
+            self._pos_new = False
+            dfr = recv(0.02)
+            wake = clockf()
+            if dfr is not None:
+                self._on_frame(dfr)
+            if self._pos_new:
+                sup.on_position(True, wake)
+            sup.poll(wake)
+            if self._pos_new:
+                if sup.state == S.RUNNING:
+                    t_k = k_run * hf
+                    kernel.set_reference(profile.value(t_k))
+                    kernel.estimate()
+                    np.copyto(c_x, xhat)
+                    kernel.step(y)
+                    t_c = clockf()
+                    send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=u.item(0))
+                    end = clockf()
+                    uk = u.item(0)
+                    c_t[0] = t_k
+                    np.copyto(c_y, y)
+                    c_u[0] = uk
+                    c_ud[0] = (uk - u_prev) / hf
+                    c_s[0] = sigma.item(0) if n_s else 0.0
+                    u_prev = uk
+                    arr = self._pos_arrival_ns
+                    tw[0] = wake
+                    tw[1] = arr
+                    tw[2] = wake - arr
+                    tw[3] = end - wake
+                    tw[4] = end - t_c
+                    tw[5] = 0
+                    tw[6] = t_c - arr
+                    if log_on:
+                        cring.write(crow)
+                        tring.write(trow)
+                    self._hist_append()
+                    self.fresh += 1
+                    k_run += 1
+                    self.steps = k_run
+                    self.ticks = k_run
+                    if k_run == n_run_max:
+                        sup.stop(end, f"duration {self.duration_s} s reached ({k_run} steps)")
+            if self._pending_events:
+                self._flush_events()
+        gc.enable()
+        self.t_end_ns = clockf()
+
+    # ------------------------------------------------------------------ shutdown
+    def _emergency_stop(self) -> None:
+        try:
+            if self.link is not None:
+                self.link.send_frame(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=VoltageFlags(0), voltage_v=0.0)
+                self._send_request(DriveStateRequest.STOPPED)
+        except Exception:
+            pass
+
+    def _shutdown(self) -> int:
+        rt.drop_rt()
+        gc.enable()
+        sup = self.sup
+        if sup.state != S.STOPPED:
+            sup.stop(time.monotonic_ns(), self.exit_reason or "loop ended")
+        safe_seen = any(h["to"] == "SAFE" for h in sup.history)
+        if not self.exit_reason:
+            if safe_seen:
+                self.exit_reason = "SAFE: " + sup.safe_reason
+            elif self.steps and self.duration_s:
+                self.exit_reason = "duration reached"
+            else:
+                self.exit_reason = sup.history[-1]["reason"] if sup.history else "stopped"
+        link = self.link
+        if link is not None:
+            link.send_frame(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=VoltageFlags(0), voltage_v=0.0)
+            self._send_request(DriveStateRequest.STOPPED)
+            self._send_heartbeat()
+            time.sleep(0.02)
+            self._send_request(DriveStateRequest.STOPPED)
+            link.drain(self._on_frame)
+        self._flush_events()
+        self.event("note", "controller stopped", exit_reason=self.exit_reason, overruns=self.overruns,
+                   stale=self.stale, steps=self.steps)
+        log_stats = {}
+        if self.logger is not None:
+            self.logger.stop()
+            log_stats = {r.spec.topic: r.stats() for r in self.rings}
+        summary = self.summary(log_stats)
+        self.summary_doc = summary
+        if self.cfg.summary:
+            with open(self.cfg.summary, "w") as f:
+                json.dump(summary, f, indent=2, default=str)
+        if self.exit_reason.startswith("signal") or self.exit_reason == "duration reached":
+            return EXIT_OK
+        return EXIT_FAULT if (safe_seen or not self.steps) else EXIT_OK
+
+    def summary(self, log_stats: dict | None = None) -> dict:
+        rows = self.timing_rows()
+        host = _host_figures(getattr(self, "_cpu_start", None), _cpu_times())
+        out = timing_summary(rows, self.baseline_ns)
+        out.update({
+            "rate_hz": self.rate_hz, "mode": self.cfg.mode, "bus": self.bus_spec,
+            "phase_us": self.phase_ns / 1e3, "spin_us": self.spin_ns / 1e3,
+            "gains": {"path": self.gf.path, "sha256": self.gf.sha256, "method": self.gf.method},
+            "switching": self.cfg.switching, "duration_s": self.duration_s,
+            "steps": self.steps, "fresh_measurements": self.fresh, "stale_measurements": self.stale,
+            "rt_granted": self.rt_info.get("granted", {}), "rt": self.rt_info,
+            "link": self.link.stats.as_dict() if self.link is not None else {},
+            "drive_last_rtt_us": self._drive_rtt_us,
+            "exit_reason": self.exit_reason, "host": host,
+            "state_history": self.sup.history,
+            "log": {"path": self.cfg.log, "rings": log_stats or {},
+                    "dropped": sum(v.get("dropped", 0) for v in (log_stats or {}).values()),
+                    "lost": sum(v.get("written", 0) - v.get("read", 0) + v.get("dropped", 0)
+                                for v in (log_stats or {}).values())},
+        })
+        return out
+
+    def _close(self) -> None:
+        try:
+            if self.link is not None:
+                self.link.close()
+        finally:
+            if self.logger is not None and self.logger.is_alive():
+                self.logger.stop()
+            for r in self.rings:
+                try:
+                    r.unlink()
+                except Exception:
+                    pass
+
+
+def _cpu_times() -> list[int] | None:
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def _host_figures(a, b) -> dict:
+    """Share of CPU time the hypervisor stole and the load average over the session: the
+    context that makes a run's timing tails comparable (or not) with another's."""
+    out: dict = {"cpus": os.cpu_count()}
+    try:
+        out["loadavg_1min"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    if a and b and len(a) > 7 and len(b) > 7:
+        d = [y - x for x, y in zip(a, b)]
+        tot = sum(d[:8]) or 1
+        out["steal_pct"] = round(100.0 * d[7] / tot, 2)
+        out["busy_pct"] = round(100.0 * (tot - d[3] - d[4] - d[7]) / tot, 2)
+    return out
+
+
+def timing_summary(rows: np.ndarray, baseline_ns: np.ndarray | None = None) -> dict:
+    """Timing figures from /timing rows (structured array with TIMING_FIELDS, as `read_mcap`
+    returns them): ticks, overruns, lateness/exec/io/measurement-age percentiles (us), and
+    the ratio of the loop's lateness to a bare spin loop's (`baseline_ns`) if given."""
+    n = int(len(rows))
+    out: dict = {"ticks": n}
+    if n == 0:
+        out.update({"overruns": 0, "overrun_ticks": 0, "lateness_us": clock.percentiles_us([]),
+                    "exec_us": clock.percentiles_us([]), "io_us": clock.percentiles_us([])})
+        return out
+    ov = rows["overrun"]
+    out["overruns"] = int(ov.sum())
+    out["overrun_ticks"] = int((ov > 0).sum())
+    out["overrun_pct"] = round(100.0 * out["overruns"] / (n + out["overruns"]), 4)
+    out["lateness_us"] = clock.percentiles_us(rows["lateness_ns"])
+    out["exec_us"] = clock.percentiles_us(rows["exec_ns"])
+    out["io_us"] = clock.percentiles_us(rows["io_ns"])
+    age = rows["meas_age_ns"]
+    out["meas_age_us"] = clock.percentiles_us(age[age >= 0])
+    if baseline_ns is not None and len(baseline_ns):
+        b = clock.percentiles_us(baseline_ns)
+        # share of bare-spin ticks woken later than half a period: host stalls in this run
+        h_ns = int(np.median(np.diff(rows["deadline_ns"]))) if n > 1 else 0
+        b["stalled_pct"] = round(100.0 * float(np.mean(baseline_ns > h_ns // 2)), 3) if h_ns > 0 else 0.0
+        out["spin_baseline_us"] = b
+        lat = out["lateness_us"]
+        out["lateness_ratio_to_spin"] = {k: (round(lat[k] / b[k], 3) if b[k] > 0 else None) for k in ("p50", "p99", "p999")}
+    return out

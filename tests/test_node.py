@@ -1,0 +1,340 @@
+"""Specification of the controller node (firmware_py.node, python -m firmware_py).
+
+Until the drive node exists the drive's part is played by `scripted_drive` below, a real OS
+process (``python tests/test_node.py drive ...``) that follows docs/hil.md: heartbeats at
+10 Hz, RUNNING on request, a position per SYNC (real time) or per command (lockstep), exit on
+request STOPPED. Its measurements are a scripted sequence, y_k = ys(k), so the test can step
+a kernel directly with the same numbers and compare the commands bit for bit.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from firmware_py.link import allocate_session_bus, open_link  # noqa: E402
+from firmware_py.protocol import (DRIVE_HEARTBEAT, DRIVE_STATE_REQUEST, POSITION, SYNC, VOLTAGE_CMD,  # noqa: E402
+                                  DriveFlags, DriveState)
+
+GAINS = os.path.join(ROOT, "gains", "paper-aem-dsmc-1000hz.json")
+PY = sys.executable
+
+
+def ys(k: int) -> tuple[float, float]:
+    """The scripted measurement sequence (m): slow oscillations of a few mm."""
+    return 2e-3 * math.sin(0.013 * k) + 1e-3, 3e-3 * math.cos(0.007 * k)
+
+
+def quantized(v: float) -> float:
+    """What the position frame delivers (1 um, the codec's round-then-divide)."""
+    return round(v * 1e6) / 1e6
+
+
+# --------------------------------------------------------------------------- scripted drive
+def scripted_drive(bus: str, mode: str, out: str, heartbeat_stop_s: float = -1.0, max_s: float = 60.0) -> None:
+    """The drive's side of docs/hil.md, minus the physics. Writes `out` (JSON) at exit:
+    the commands received (answers_counter, voltage_v, flags) and counts."""
+    link = open_link(bus, 1)
+    state = DriveState.IDLE
+    t_start = time.monotonic()
+    next_hb = 0.0
+    k = 0
+    last_pos_counter = None
+    cmds, syncs = [], 0
+    t_running = None
+
+    def send_pos():
+        nonlocal last_pos_counter
+        y1, y2 = ys(k)
+        link.send_frame(POSITION, y1_m=y1, y2_m=y2)
+        last_pos_counter = link._tx_counter["position"]
+
+    try:
+        while time.monotonic() - t_start < max_s:
+            now = time.monotonic()
+            hb_alive = heartbeat_stop_s < 0 or t_running is None or now - t_running < heartbeat_stop_s
+            if now >= next_hb and hb_alive:
+                link.send_frame(DRIVE_HEARTBEAT, state=state, flags=DriveFlags(0))
+                next_hb = now + 0.1
+            d = link.recv(0.01)
+            if d is None:
+                continue
+            if d.frame is DRIVE_STATE_REQUEST:
+                req = d["requested_state"]
+                if req.name == "STOPPED":
+                    state = DriveState.STOPPED
+                    link.send_frame(DRIVE_HEARTBEAT, state=state, flags=DriveFlags(0))
+                    break
+                if req.name == "RUNNING" and state != DriveState.RUNNING:
+                    state = DriveState.RUNNING
+                    t_running = time.monotonic()
+                    k = 0
+                    if mode == "lockstep":
+                        send_pos()
+            elif state == DriveState.RUNNING and d.frame is SYNC and mode == "realtime":
+                syncs += 1
+                send_pos()
+                k += 1
+            elif state == DriveState.RUNNING and d.frame is VOLTAGE_CMD:
+                cmds.append([d["answers_counter"], d["voltage_v"], int(d["flags"])])
+                if mode == "lockstep" and d["answers_counter"] == last_pos_counter:
+                    k += 1
+                    send_pos()
+    finally:
+        with open(out, "w") as f:
+            json.dump({"cmds": cmds, "syncs": syncs, "k": k, "link": link.stats.as_dict()}, f)
+        link.close()
+
+
+def gain_file_at(rate_hz: float, tmp_path) -> str:
+    """The paper's AEM-DSMC gains discretized exactly for another rate (numpy expm, as the
+    firmware's validator recomputes it)."""
+    from firmware_py.gainfile import load_gain_file
+    from firmware_py.realization import discretize, expm_numpy
+    doc = json.load(open(GAINS))
+    d = discretize(load_gain_file(GAINS).realization, 1.0 / rate_hz, expm_numpy)
+    doc["discrete"].update(rate_hz=rate_hz, h=1.0 / rate_hz, Phi=d.Phi.tolist(), Gamma_y=d.Gamma_y.tolist(),
+                           Gamma_s=d.Gamma_s.tolist())
+    path = tmp_path / f"aem-{rate_hz:g}hz.json"
+    path.write_text(json.dumps(doc))
+    return str(path)
+
+
+def start_drive(bus, mode, tmp_path, **kw):
+    out = str(tmp_path / "drive.json")
+    args = [PY, os.path.abspath(__file__), "drive", bus, mode, out, json.dumps(kw)]
+    return subprocess.Popen(args, cwd=ROOT), out
+
+
+def run_node(args, timeout=60, **kw):
+    return subprocess.run([PY, "-m", "firmware_py", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+# --------------------------------------------------------------------------- lockstep
+def test_lockstep_commands_equal_a_kernel_stepped_directly_bit_for_bit(tmp_path):
+    from firmware_py.gainfile import load_gain_file
+    from firmware_py.kernels import make_kernel
+    bus = allocate_session_bus()
+    drive, out = start_drive(bus, "lockstep", tmp_path)
+    try:
+        r = run_node(["--bus", bus, "--gains", GAINS, "--mode", "lockstep", "--duration", "0.4",
+                      "--summary", str(tmp_path / "s.json"), "--rt", "off"])
+    finally:
+        drive.wait(20)
+    assert r.returncode == 0, r.stderr
+    cmds = json.load(open(out))["cmds"]
+    got = [c for c in cmds if c[2] & 1]  # the last one is the 0 V without ENABLE of the stop
+    assert cmds[-1][1:] == [0.0, 0]
+    assert len(got) == 400
+    kern = make_kernel(load_gain_file(GAINS), switching="sign")
+    kern.reset()
+    want = []
+    for k in range(400):
+        y1, y2 = ys(k)
+        want.append(kern.step(np.array([quantized(y1), quantized(y2)])).item(0))
+    assert [c[1] for c in got] == want  # bit for bit: floats compared with ==
+    s = json.load(open(tmp_path / "s.json"))
+    assert s["steps"] == 400 and s["mode"] == "lockstep"
+
+
+# --------------------------------------------------------------------------- real time
+def test_realtime_session_counts_ticks_drops_nothing_and_logs_timing(tmp_path):
+    from firmware_py.mcaplog import read_mcap
+    from firmware_py.node import timing_summary
+    bus = allocate_session_bus()
+    drive, out = start_drive(bus, "realtime", tmp_path)
+    log, summ = str(tmp_path / "c.mcap"), str(tmp_path / "s.json")
+    gains = gain_file_at(200.0, tmp_path)
+    try:
+        # 200 Hz and a 200 ms position timeout: the test must survive a loaded shared VM (the
+        # 1 kHz / 5 kHz figures are the benchmark's business)
+        r = run_node(["--bus", bus, "--gains", gains, "--duration", "2", "--log", log, "--summary", summ,
+                      "--baseline-s", "0.5", "--position-timeout-ms", "200"])
+    finally:
+        drive.wait(20)
+    assert r.returncode == 0, r.stderr
+    s = json.load(open(summ))
+    for key in ("ticks", "overruns", "stale_measurements", "lateness_us", "exec_us", "io_us", "rt_granted",
+                "link", "exit_reason", "state_history", "spin_baseline_us", "lateness_ratio_to_spin"):
+        assert key in s, key
+    for key in ("p50", "p99", "p999", "max"):
+        assert key in s["lateness_us"]
+    assert 400 - s["overruns"] <= s["steps"] <= 400 and s["rate_hz"] == 200.0
+    assert s["exit_reason"] == "duration reached"
+    assert [h["to"] for h in s["state_history"]] == ["WAITING_FOR_DRIVE", "ARMED", "RUNNING", "STOPPED"]
+    # overruns: under 5 %, plus twice what host stalls did to a bare spin loop in the same run
+    # (this shared VM has phases of 25-50 % CPU steal with multi-ms stalls)
+    stalled = s["spin_baseline_us"]["stalled_pct"]
+    assert s["overrun_ticks"] < (0.05 + 2 * stalled / 100) * s["ticks"]
+    assert s["log"]["dropped"] == 0 and s["log"]["lost"] == 0
+    m = read_mcap(log)
+    assert not m.truncated
+    assert len(m["/timing"]) == s["ticks"]
+    assert len(m["/controller"]) == s["steps"]
+    # the summary is recomputable from the log
+    again = timing_summary(m["/timing"])
+    assert again["lateness_us"] == s["lateness_us"] and again["overruns"] == s["overruns"]
+    assert any(e.get("kind") == "state" and e.get("to") == "RUNNING" for e in m.events)
+    assert "gains_sha256" in m.metadata["session"] and "rt" in m.metadata["session"]
+    # the drive saw one SYNC per tick and a command for nearly every one
+    d = json.load(open(out))
+    assert d["syncs"] >= s["steps"]
+    assert len(d["cmds"]) >= 0.95 * s["steps"]
+    # lateness judged against the same run's bare spin loop, with a generous factor (this is a
+    # test on a shared 2-core VM; the benchmark judges the 1.5x / 2x targets)
+    assert s["lateness_us"]["p50"] <= 10 * max(s["spin_baseline_us"]["p50"], 1.0) + 50, s["lateness_us"]
+
+
+# --------------------------------------------------------------------------- bad input, signals
+def test_a_gain_file_missing_a_field_exits_2_naming_the_field(tmp_path):
+    doc = json.load(open(GAINS))
+    del doc["limits"]["u_max_v"]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    r = run_node(["--bus", allocate_session_bus(), "--gains", str(bad)])
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "limits.u_max_v" in lines[0] and "missing" in lines[0]
+
+
+def test_a_gain_file_for_another_rate_exits_2_naming_the_rate(tmp_path):
+    r = run_node(["--bus", allocate_session_bus(), "--gains", GAINS, "--rate", "500"])
+    assert r.returncode == 2
+    assert "discrete.rate_hz" in r.stderr and "500" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_bad_option_exits_2_with_one_line(tmp_path):
+    r = run_node(["--bus", "nonsense:x", "--gains", GAINS])
+    assert r.returncode == 2 and "--bus" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = run_node(["--bus", allocate_session_bus(), "--gains", GAINS, "--phase-us", "600"])
+    assert r.returncode == 2 and "--phase-us" in r.stderr
+
+
+def test_sigterm_stops_the_drive_exits_0_and_finishes_the_log(tmp_path):
+    from firmware_py.mcaplog import read_mcap
+    bus = allocate_session_bus()
+    drive, out = start_drive(bus, "realtime", tmp_path)
+    log, summ = str(tmp_path / "c.mcap"), str(tmp_path / "s.json")
+    node = subprocess.Popen([PY, "-m", "firmware_py", "--bus", bus, "--gains", GAINS, "--log", log,
+                             "--summary", summ, "--baseline-s", "0"], cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:  # wait until RUNNING: the drive has received commands
+            time.sleep(0.2)
+            if os.path.exists(log) and os.path.getsize(log) > 2000:
+                break
+        time.sleep(1.0)
+        node.send_signal(signal.SIGTERM)
+        _, err = node.communicate(timeout=30)
+    finally:
+        drive.wait(20)
+    assert node.returncode == 0, err
+    assert drive.returncode == 0  # the drive got its STOPPED request
+    m = read_mcap(log)
+    assert not m.truncated and m.error == ""
+    s = json.load(open(summ))
+    assert s["exit_reason"] == "signal SIGTERM"
+    assert s["state_history"][-1]["to"] == "STOPPED"
+    assert len(m["/timing"]) == s["ticks"] > 0
+    assert s["log"]["lost"] == 0
+
+
+# --------------------------------------------------------------------------- kernel filter
+def test_the_kernel_filter_drops_own_echoes_and_drive_status_and_passes_the_rest():
+    from firmware_py.node import install_echo_filter
+    from firmware_py.protocol import DRIVE_STATUS, PROTOCOL, VoltageFlags
+    bus = allocate_session_bus()
+    ctrl, drive = open_link(bus, 2), open_link(bus, 1)
+    try:
+        assert "BPF" in install_echo_filter(ctrl, also_drop=(PROTOCOL.arbitration_id(DRIVE_STATUS),))
+        ctrl.send_frame(SYNC, sync_count=1)
+        ctrl.send_frame(VOLTAGE_CMD, answers_counter=0, flags=VoltageFlags(0), voltage_v=0.0)
+        drive.send_frame(POSITION, y1_m=1e-3, y2_m=0.0)
+        drive.send_frame(DRIVE_STATUS, answers_counter=0, flags=DriveFlags(0), rtt_us=5)
+        drive.send_frame(DRIVE_HEARTBEAT, state=DriveState.IDLE, flags=DriveFlags(0))
+        drive.send(0x7FF, b"\x00\x01")  # garbage still reaches the Link, to be counted
+        time.sleep(0.05)
+        assert [d.name for d in ctrl.drain()] == ["position", "drive_heartbeat"]
+        assert ctrl.stats.dropped_own == 0 and ctrl.stats.unknown_id == 1
+        assert [d.name for d in drive.drain()] == ["sync", "voltage_cmd"]  # others still hear us
+    finally:
+        ctrl.close()
+        drive.close()
+
+
+# --------------------------------------------------------------------------- allocation
+def test_kernel_step_and_log_handoff_allocate_nothing_per_tick():
+    """tracemalloc over estimate + step + filling both records + two ring writes."""
+    from firmware_py.gainfile import load_gain_file
+    from firmware_py.kernels import make_kernel
+    from firmware_py.logring import CONTROLLER_FIELDS, TIMING_FIELDS, Ring
+    kern = make_kernel(load_gain_file(GAINS), switching="sign")
+    kern.reset()
+    tr = Ring.create("/timing", TIMING_FIELDS, 1 << 14)
+    cr = Ring.create("/controller", CONTROLLER_FIELDS, 1 << 14)
+    try:
+        trec, crec = tr.record(), cr.record()
+        tw, trow, crow = trec.words, trec.row, crec.row
+        c_t, c_y, c_x, c_u, c_ud, c_s = (crec[n] for n in ("t_s", "y", "xhat", "u", "u_dot", "sigma"))
+        y = np.array([1e-3, -2e-3])
+        u, xhat, sigma = kern.u, kern.xhat, kern.sigma
+
+        def ticks(n):  # the node's tick body minus the bus calls
+            for k in range(n):
+                kern.set_reference(1e-3)  # a constant set-point: returns at once
+                kern.estimate()
+                np.copyto(c_x, xhat)
+                kern.step(y)
+                uk = u.item(0)
+                c_t[0] = k * 1e-3
+                np.copyto(c_y, y)
+                c_u[0] = uk
+                c_ud[0] = uk * 1e3
+                c_s[0] = sigma.item(0)
+                cr.write(crow)
+                tw[0] = k
+                tw[2] = k
+                tw[6] = -1
+                tr.write(trow)
+            tr._hdr[16] = tr._head  # consume (as the logger would), outside the measurement
+            cr._hdr[16] = cr._head
+
+        def measure(n):
+            ticks(300)  # past the small-int cache (<= 256) for k and the ring heads
+            tracemalloc.start()
+            tracemalloc.reset_peak()
+            base, _ = tracemalloc.get_traced_memory()
+            ticks(n)
+            cur, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+            return cur - base, peak - base
+
+        # A window of n ticks leaves a constant residue (the int objects that hold the last
+        # tick index and each ring's head), so compare a short and a long window: anything
+        # allocated per tick would grow with n
+        c0, p0 = measure(1000)
+        c1, p1 = measure(4000)
+        assert c1 - c0 == 0
+        assert p1 - p0 == 0
+        assert c1 <= 128 and p1 <= 512  # the residue is a handful of objects, not a buffer
+    finally:
+        tr.unlink()
+        cr.unlink()
+
+
+if __name__ == "__main__" and len(sys.argv) > 1 and sys.argv[1] == "drive":
+    kw = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
+    scripted_drive(sys.argv[2], sys.argv[3], sys.argv[4], **kw)

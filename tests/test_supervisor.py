@@ -1,0 +1,119 @@
+"""Specification of the controller's supervisor (firmware_py.supervisor) and its watchdogs in a
+real session (drive heartbeat lost -> SAFE -> STOPPED, events in the MCAP log)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from firmware_py.protocol import ControllerState as S
+from firmware_py.protocol import DriveState as D
+from firmware_py.supervisor import Supervisor, TransitionError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MS = 1_000_000
+
+
+def started(events=None) -> Supervisor:
+    sup = Supervisor(lambda *a, **k: events.append((a, k)) if events is not None else None)
+    sup.booted(0)
+    return sup
+
+
+def running(events=None) -> Supervisor:
+    sup = started(events)
+    sup.on_drive_heartbeat(D.IDLE, 10 * MS)
+    sup.on_position(True, 20 * MS)
+    sup.entered_running(20 * MS)
+    return sup
+
+
+def test_the_normal_session_walks_booting_waiting_armed_running_stopped():
+    events = []
+    sup = running(events)
+    assert sup.state == S.RUNNING
+    sup.stop(30 * MS, "duration reached")
+    assert sup.history_names == ["WAITING_FOR_DRIVE", "ARMED", "RUNNING", "STOPPED"]
+    assert [a[1] for a, _ in events] == ["state"] * 4  # every transition is an event
+    assert all(a[2] for a, _ in events)  # with a reason
+
+
+def test_drive_heartbeat_running_also_arms_to_running():
+    sup = started()
+    sup.on_drive_heartbeat(D.IDLE, 1 * MS)
+    sup.on_drive_heartbeat(D.RUNNING, 2 * MS)
+    assert sup.state == S.RUNNING and sup.history[-1]["reason"] == "drive heartbeat RUNNING"
+
+
+def test_drive_heartbeat_lost_for_500_ms_is_safe_then_stopped_after_the_hold():
+    sup = running()
+    for t in range(21, 500, 10):  # positions keep coming, heartbeats stopped at 10 ms
+        sup.on_position(True, t * MS)
+        assert sup.poll(t * MS) == S.RUNNING
+    sup.on_position(True, 511 * MS)
+    assert sup.poll(511 * MS) == S.SAFE
+    assert "heartbeat lost" in sup.history[-1]["reason"]
+    assert sup.poll(600 * MS) == S.SAFE
+    assert sup.poll(611 * MS) == S.STOPPED
+    assert "after SAFE" in sup.history[-1]["reason"]
+
+
+def test_no_fresh_position_for_50_ms_is_safe():
+    sup = running()
+    sup.on_drive_heartbeat(D.RUNNING, 60 * MS)
+    assert sup.poll(69 * MS) == S.RUNNING
+    assert sup.poll(71 * MS) == S.SAFE
+    assert "no fresh position" in sup.safe_reason
+
+
+def test_drive_reporting_safe_makes_the_controller_safe():
+    sup = running()
+    sup.on_drive_heartbeat(D.SAFE, 25 * MS)
+    assert sup.state == S.SAFE and sup.safe_reason == "drive reports SAFE"
+
+
+def test_transitions_outside_the_machine_raise():
+    sup = started()
+    with pytest.raises(TransitionError, match="WAITING_FOR_DRIVE -> RUNNING"):
+        sup.to(S.RUNNING, 1, "skipping ARMED")
+
+
+def test_stop_is_idempotent_and_allowed_from_every_live_state():
+    for make in (started, running):
+        sup = make()
+        sup.stop(1, "signal SIGTERM")
+        sup.stop(2, "again")
+        assert sup.state == S.STOPPED and sup.history_names.count("STOPPED") == 1
+
+
+def test_session_with_drive_heartbeat_lost_goes_safe_then_stopped_and_logs_it(tmp_path):
+    from firmware_py.link import allocate_session_bus
+    from firmware_py.mcaplog import read_mcap
+    bus = allocate_session_bus()
+    out = str(tmp_path / "drive.json")
+    drive = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "test_node.py"), "drive", bus,
+                              "realtime", out, json.dumps({"heartbeat_stop_s": 0.5, "max_s": 20})], cwd=ROOT)
+    log, summ = str(tmp_path / "c.mcap"), str(tmp_path / "s.json")
+    try:
+        r = subprocess.run([sys.executable, "-m", "firmware_py", "--bus", bus, "--gains",
+                            os.path.join(ROOT, "gains", "paper-aem-dsmc-1000hz.json"), "--duration", "10",
+                            "--log", log, "--summary", summ, "--baseline-s", "0"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=40)
+    finally:
+        drive.wait(30)
+    assert r.returncode == 3, r.stderr  # a session that ended in SAFE is a fault
+    s = json.load(open(summ))
+    names = [h["to"] for h in s["state_history"]]
+    assert names[-2:] == ["SAFE", "STOPPED"]
+    safe = s["state_history"][-2]
+    assert "heartbeat lost" in safe["reason"]
+    m = read_mcap(log)
+    reasons = [e.get("text", "") for e in m.events if e.get("kind") == "state"]
+    assert any("heartbeat lost" in t for t in reasons) and any("after SAFE" in t for t in reasons)
+    # in SAFE the node commanded 0 V without ENABLE, and asked the drive to stop at the end
+    cmds = json.load(open(out))["cmds"]
+    assert cmds[-1][1:] == [0.0, 0]
+    assert drive.returncode == 0
