@@ -162,6 +162,8 @@ def run(args: argparse.Namespace) -> int:
         ctrl_argv += ["--setpoint", args.setpoint]
     if args.rt:
         ctrl_argv += ["--rt", args.rt]
+    if args.mode == "realtime":
+        ctrl_argv += ["--baseline-s", f"{args.baseline_s:g}"]
     # a session's outputs are its own: stale files of an earlier run must not be reported
     for name in ("controller.mcap", "drive.mcap", "controller.json", "drive.json", "report.json", "report.md"):
         (out / name).unlink(missing_ok=True)
@@ -267,6 +269,8 @@ def register(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--no-xi-x", action="store_true", help="switch the unmodelled dynamics (27) off")
     ap.add_argument("--no-xi-y", action="store_true", help="switch the output disturbance (28) off")
     ap.add_argument("--rt", choices=("auto", "off"), default=None, help="controller real-time measures")
+    ap.add_argument("--baseline-s", type=float, default=3.0,
+                    help="bare spin loop measured by the controller before the session, s (default 3)")
     ap.add_argument("--no-offline", action="store_true", help="skip the offline comparison run")
     ap.add_argument("--out", default="out/hil", help="output folder (default out/hil)")
     ap.set_defaults(func=run)

@@ -216,6 +216,13 @@ def build_report(paths: list[str], out: Path, *, summaries: dict | None = None, 
         except (TypeError, ValueError):
             rg = meta["rt_granted"]
     rep["rt_granted"] = rg
+    cs = summaries.get("controller") or {}
+    if cs.get("spin_baseline_us"):
+        # the same-run bare spin loop (measured by the controller before its loop)
+        rep["timing"]["spin_baseline_lateness_us"] = cs["spin_baseline_us"]
+        rep["timing"]["lateness_ratio_to_spin"] = cs.get("lateness_ratio_to_spin")
+    if (summaries.get("drive") or {}).get("rt_granted"):
+        rep["rt_granted_drive"] = summaries["drive"]["rt_granted"]
     stats = {}
     for k, v in found.items():
         if k in ("controller", "drive"):

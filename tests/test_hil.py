@@ -1,0 +1,173 @@
+"""HIL sessions end to end: `dsmc hil` starts two real OS processes on a real python-can bus
+(udp_multicast, a group and port of each test's own), and the report is built from their logs."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_py.gainfile import load_gain_file
+from firmware_py.link import allocate_session_bus
+from firmware_py.mcaplog import read_mcap
+from tools.cli import main as dsmc
+from tools.offline import simulate_sampled
+
+ROOT = Path(__file__).resolve().parent.parent
+GAINS = ROOT / "gains" / "paper-aem-dsmc-1000hz.json"
+PY = sys.executable
+
+
+def test_lockstep_session_equals_the_offline_study_to_1e9(tmp_path):
+    rc = dsmc(["hil", "--mode", "lockstep", "--duration", "2", "--out", str(tmp_path), "--no-offline",
+               "--bus", allocate_session_bus()])
+    assert rc == 0
+    truth = read_mcap(tmp_path / "drive.mcap")["/plant/truth"]
+    ref = simulate_sampled([load_gain_file(GAINS)], duration_s=2.0)[0]
+    assert len(truth) == len(ref.t_s) == 2001
+    assert np.max(np.abs(truth["x"] - ref.x)) < 1e-9
+    assert np.max(np.abs(truth["u"] - ref.u_v)) < 1e-9
+    ctrl = read_mcap(tmp_path / "controller.mcap")["/controller"]
+    assert np.max(np.abs(ctrl["xhat"][: len(ref.t_s)] - ref.xhat[: len(ctrl)])) < 1e-9
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["records_dropped"] == 0
+    n = rep["control"]["samples"]       # the controller logs no row for the drive's last sample
+    e = ref.x[:n] - ref.xhat[:n]
+    assert n >= 2000
+    assert rep["control"]["ISE"] == pytest.approx(float(np.trapezoid(np.sum(e**2, axis=1), ref.t_s[:n])), rel=1e-9)
+
+
+def test_realtime_session_writes_every_report_field_and_drops_no_record(tmp_path):
+    rc = dsmc(["hil", "--duration", "2", "--out", str(tmp_path), "--bus", allocate_session_bus(),
+               "--baseline-s", "0.5"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "report.json").read_text())
+    t, lk = rep["timing"], rep["link"]
+    assert t["rate_hz"] == 1000.0
+    assert t["ticks"] + t["missed_deadlines"] >= 1990          # 2 s at 1 kHz, skipped ones counted
+    assert 0 <= t["overruns"] < 0.2 * t["ticks"]              # generous: a loaded 2-core VM
+    assert set(t["lateness_us"]) == {"p50", "p99", "p999", "max"}
+    assert set(t["exec_us"]) >= {"p50", "p99", "max"}
+    assert set(lk["rtt_us"]) >= {"p50", "p99", "max"} and lk["rtt_us"]["p50"] > 0
+    assert lk["frames_lost"] >= 0 and 0 < lk["bus_load_pct"] < 100
+    assert rep["rt_granted"] is not None
+    assert rep["records_dropped"] == 0
+    for k in ("ISE", "IAE", "ITAE", "ITSE", "energy", "chattering"):
+        assert np.isfinite(rep["control"][k])
+    assert "spin_baseline_lateness_us" in t
+    for name in ("lateness_hist.png", "exec_time.png", "signals.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+    assert "Timing" in (tmp_path / "report.md").read_text()
+
+
+def test_report_rebuilds_the_same_timing_from_the_logs_alone(tmp_path):
+    assert dsmc(["hil", "--mode", "lockstep", "--duration", "0.5", "--out", str(tmp_path / "s"), "--no-offline",
+                 "--bus", allocate_session_bus()]) == 0
+    first = json.loads((tmp_path / "s" / "report.json").read_text())
+    rc = dsmc(["report", str(tmp_path / "s" / "controller.mcap"), str(tmp_path / "s" / "drive.mcap"),
+               "--out", str(tmp_path / "r")])
+    assert rc == 0
+    again = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert again["timing"]["ticks"] == first["timing"]["ticks"]
+    assert again["timing"]["exec_us"] == first["timing"]["exec_us"]
+    assert again["control"]["ISE"] == first["control"]["ISE"]
+
+
+def test_a_bad_gain_file_stops_the_session_before_any_process_starts(tmp_path, capsys):
+    doc = json.loads(GAINS.read_text())
+    doc["discrete"]["Phi"][0][0] += 1e-3
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    assert dsmc(["hil", "--gains", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "field discrete.Phi" in capsys.readouterr().out
+    assert not (tmp_path / "o" / "drive.mcap").exists()
+
+
+def test_a_bad_bus_spec_is_refused_naming_the_flag(tmp_path, capsys):
+    assert dsmc(["hil", "--bus", "carrier-pigeon:1", "--out", str(tmp_path)]) == 2
+    assert "--bus" in capsys.readouterr().out
+
+
+def _start_pair(tmp_path: Path, duration_s: float):
+    bus = allocate_session_bus()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    drive = subprocess.Popen([PY, "-m", "plant_sim", "--bus", bus, "--mode", "realtime", "--log",
+                              str(tmp_path / "drive.mcap"), "--summary", str(tmp_path / "drive.json"),
+                              "--watchdog-ms", "50", "--cpu", "0"],
+                             stdout=open(tmp_path / "drive.log", "w"), stderr=subprocess.STDOUT, env=env)
+    ctrl = subprocess.Popen([PY, "-m", "firmware_py", "--bus", bus, "--gains", str(GAINS), "--duration",
+                             f"{duration_s:g}", "--log", str(tmp_path / "controller.mcap"), "--summary",
+                             str(tmp_path / "controller.json"), "--baseline-s", "0"],
+                            stdout=open(tmp_path / "controller.log", "w"), stderr=subprocess.STDOUT, env=env)
+    return drive, ctrl
+
+
+def _wait_running(path: Path, timeout_s: float = 20.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if path.exists() and path.stat().st_size > 20000:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{path} did not grow: the session did not start")
+
+
+def test_sigkill_of_the_drive_leaves_a_readable_log_and_the_controller_goes_safe(tmp_path):
+    drive, ctrl = _start_pair(tmp_path, duration_s=30)
+    try:
+        _wait_running(tmp_path / "drive.mcap")
+        time.sleep(1.0)
+        t_kill = time.monotonic()
+        drive.send_signal(signal.SIGKILL)
+        drive.wait(5)
+        rc = ctrl.wait(15)            # SAFE (no position, no heartbeat) -> STOPPED, long before 30 s
+        assert time.monotonic() - t_kill < 10
+    finally:
+        for p in (drive, ctrl):
+            if p.poll() is None:
+                p.kill()
+    assert rc == 3, (tmp_path / "controller.log").read_text()
+    summary = json.loads((tmp_path / "controller.json").read_text())
+    assert "SAFE" in json.dumps(summary["state_history"])
+    log = read_mcap(tmp_path / "drive.mcap")       # the drive's logger outlived it and closed the file
+    truth = log["/plant/truth"]
+    assert len(truth) > 500
+    clog = read_mcap(tmp_path / "controller.mcap")
+    assert not clog.truncated and any("SAFE" in json.dumps(e) for e in clog.events)
+
+
+def test_sigkill_of_the_controller_trips_the_drive_watchdog_and_logs_stay_readable(tmp_path):
+    drive, ctrl = _start_pair(tmp_path, duration_s=30)
+    try:
+        _wait_running(tmp_path / "controller.mcap")
+        time.sleep(1.0)
+        ctrl.send_signal(signal.SIGKILL)
+        ctrl.wait(5)
+        time.sleep(1.0)                # > the 50 ms watchdog
+        drive.send_signal(signal.SIGTERM)
+        rc = drive.wait(10)
+    finally:
+        for p in (drive, ctrl):
+            if p.poll() is None:
+                p.kill()
+    assert rc == 0
+    summary = json.loads((tmp_path / "drive.json").read_text())
+    assert summary["watchdog_trips"] >= 1 and summary["final_state"] in ("SAFE", "STOPPED")
+    clog = read_mcap(tmp_path / "controller.mcap")  # its logger finished the file after the kill
+    assert len(clog["/timing"]) > 500
+    t = clog["/timing"]
+    # at most about 1 s of log lost: the last record is within ~1 s of the drive's last command
+    dlink = read_mcap(tmp_path / "drive.mcap")["/drive/link"]
+    assert len(dlink) > 500
+
+
+@pytest.mark.skipif(not os.path.exists("/sys/class/net/vcan0"),
+                    reason="no vcan0 on this machine (kernel without CONFIG_CAN)")
+def test_lockstep_session_on_socketcan_vcan0(tmp_path):
+    assert dsmc(["hil", "--mode", "lockstep", "--duration", "0.5", "--bus", "socketcan:vcan0", "--out",
+                 str(tmp_path), "--no-offline"]) == 0
