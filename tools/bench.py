@@ -126,11 +126,20 @@ def bench_gains(out: Path) -> dict:
     return run_benchmark(out / "gains")
 
 
-def bench_hil(out: Path, duration_s: float = 10.0) -> dict:
+def _stale_pct(rep: dict) -> float | None:
+    c = rep.get("nodes", {}).get("controller", {}) or {}
+    f, s = c.get("fresh_measurements"), c.get("stale_measurements")
+    return 100.0 * s / (f + s) if f is not None and s is not None and (f + s) else None
+
+
+def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> dict:
+    """Real-time sessions of the paper's AEM-DSMC at each rate; the plant step is held at
+    0.1 ms (substeps = 10 kHz / rate), the 1 kHz default, so that the drive's work per period
+    shrinks with the period as a real drive's would not need to."""
     res = {}
-    for rate in (1000, 2000, 5000):
-        d = out / f"hil_{rate}hz"
-        gains = d / f"aem-dsmc-{rate}hz.json"
+    for rate in rates:
+        d = out / f"hil_{rate:g}hz"
+        gains = d / f"aem-dsmc-{rate:g}hz.json"
         d.mkdir(parents=True, exist_ok=True)
         if rate == 1000:
             gains = Path(__file__).resolve().parent.parent / "gains" / "paper-aem-dsmc-1000hz.json"
@@ -139,15 +148,20 @@ def bench_hil(out: Path, duration_s: float = 10.0) -> dict:
             from gains.paper import paper_gain_files
 
             write_gain_file(paper_gain_files(rate)["aem-dsmc"], gains)
+        sub = max(1, int(round(10000 / rate)))
         r = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--gains", str(gains), "--duration",
-                            f"{duration_s:g}", "--out", str(d), "--no-offline"], capture_output=True, text=True)
+                            f"{duration_s:g}", "--out", str(d), "--no-offline", "--baseline-s", f"{duration_s:g}",
+                            "--substeps", str(sub)], capture_output=True, text=True)
         rep = json.loads((d / "report.json").read_text()) if (d / "report.json").exists() else {}
         t = rep.get("timing", {})
-        res[f"{rate}hz"] = {"returncode": r.returncode, "ticks": t.get("ticks"), "overruns": t.get("overruns"),
+        res[f"{rate:g}hz"] = {"returncode": r.returncode, "substeps": sub, "ticks": t.get("ticks"), "overruns": t.get("overruns"),
                            "overrun_pct": (100.0 * t["overruns"] / t["ticks"]) if t.get("ticks") else None,
                            "lateness_us": t.get("lateness_us"), "exec_us": t.get("exec_us"),
                            "rtt_us": rep.get("link", {}).get("rtt_us"),
-                           "spin_baseline_lateness_us": (rep.get("nodes", {}).get("controller", {}) or {}).get("spin_baseline_lateness_us"),
+                           "spin_baseline_lateness_us": t.get("spin_baseline_lateness_us"),
+                           "lateness_ratio_to_spin": t.get("lateness_ratio_to_spin"),
+                           "stale_pct": _stale_pct(rep),
+                           "host": (rep.get("nodes", {}).get("controller", {}) or {}).get("host"),
                            "records_dropped": rep.get("records_dropped")}
     return res
 
@@ -164,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
                                  "numpy": np.__version__}, "created_unix_s": time.time()}
     fns = {"kernel": bench_kernel, "plant": bench_plant, "study": lambda: bench_study(out),
            "codec": bench_codec, "link": bench_link, "log": lambda: bench_log(out),
-           "gains": lambda: bench_gains(out), "hil": lambda: bench_hil(out, args.hil_duration)}
+           "gains": lambda: bench_gains(out),
+           "hil": lambda: bench_hil(out, args.hil_duration, tuple(float(r) for r in args.hil_rates.split(",")))}
     for s in suites:
         print(f"== {s}", flush=True)
         t0 = time.perf_counter()
@@ -183,5 +198,6 @@ def run(args: argparse.Namespace) -> int:
 def register(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--only", default="all", help=f"comma-separated suites: {', '.join(SUITES)} (default all)")
     ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
+    ap.add_argument("--hil-rates", default="1000,2000,5000", help="rates of the HIL timing sessions, Hz")
     ap.add_argument("--hil-duration", type=float, default=10.0, help="seconds per HIL timing session (default 10)")
     ap.set_defaults(func=run)
