@@ -171,3 +171,24 @@ def test_sigkill_of_the_controller_trips_the_drive_watchdog_and_logs_stay_readab
 def test_lockstep_session_on_socketcan_vcan0(tmp_path):
     assert dsmc(["hil", "--mode", "lockstep", "--duration", "0.5", "--bus", "socketcan:vcan0", "--out",
                  str(tmp_path), "--no-offline"]) == 0
+
+
+def test_lockstep_set_point_session_equals_the_offline_run_with_the_same_profile(tmp_path):
+    """Section 5.1's goal over the bus: a step and a ramp of y2's set-point, no disturbances,
+    the linear method (it settles); the session equals the offline run with that r(t)."""
+    from firmware_py.scenario import parse_setpoint
+    from plant_sim.disturbances import DisturbanceConfig
+
+    gains = ROOT / "gains" / "paper-pole-placement-1000hz.json"
+    spec = "0.5=0.05; 2..3=0.1"
+    assert dsmc(["hil", "--mode", "lockstep", "--duration", "6", "--gains", str(gains), "--setpoint", spec,
+                 "--no-xi-x", "--no-xi-y", "--x0", "0,0,0,0,0", "--out", str(tmp_path), "--no-offline",
+                 "--bus", allocate_session_bus()]) == 0
+    profile = parse_setpoint(spec)
+    ref = simulate_sampled([load_gain_file(gains)], duration_s=6.0, disturbances=DisturbanceConfig.none(),
+                           x0=np.zeros(5), reference=profile.value)[0]
+    truth = read_mcap(tmp_path / "drive.mcap")["/plant/truth"]
+    assert len(truth) == len(ref.t_s)
+    assert np.max(np.abs(truth["x"] - ref.x)) < 1e-9
+    # and the second mass is on its way to the last set-point (slowest closed-loop pole -0.5 1/s)
+    assert 0.05 < truth["x"][-1, 2] < 0.11

@@ -22,7 +22,46 @@ from pathlib import Path
 
 import numpy as np
 
-SUITES = ("kernel", "plant", "study", "codec", "link", "log", "gains", "hil")
+SUITES = ("kernel", "plant", "study", "codec", "link", "log", "gains", "rt", "hil")
+
+_SPIN_PROBE = r"""
+import os, sys, time, json
+fifo = sys.argv[1] == "fifo"
+os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+granted = False
+if fifo:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10)); granted = True
+    except OSError as e:
+        granted = str(e)
+clk = time.monotonic_ns
+end = clk() + int(float(sys.argv[2]) * 1e9)
+last = clk(); gaps = []
+while True:
+    now = clk()
+    if now - last > 100_000:
+        gaps.append(now - last)
+    last = now
+    if now > end:
+        break
+print(json.dumps({"fifo": granted, "gaps_over_100us": len(gaps), "gaps_over_10ms": sum(g > 10_000_000 for g in gaps),
+                  "max_gap_ms": max(gaps, default=0) / 1e6, "total_gap_ms": sum(gaps) / 1e6}))
+"""
+
+
+def bench_rt(seconds: float = 3.0) -> dict:
+    """What DESIGN.md warns of, measured: a thread spinning 100 % under SCHED_FIFO meets the
+    kernel's RT throttling (sched_rt_runtime_us), under SCHED_OTHER it does not. Each probe
+    is a separate process pinned to the last core; a throttled probe only stalls itself."""
+    out = {}
+    for mode in ("other", "fifo"):
+        r = subprocess.run([sys.executable, "-c", _SPIN_PROBE, mode, f"{seconds:g}"], capture_output=True, text=True)
+        out[mode] = json.loads(r.stdout) if r.returncode == 0 and r.stdout.strip() else {"error": r.stderr[-300:]}
+    try:
+        out["sched_rt_runtime_us"] = int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text())
+    except (OSError, ValueError):
+        pass
+    return out
 
 
 def _stats_ns(a) -> dict:
@@ -178,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
                                  "numpy": np.__version__}, "created_unix_s": time.time()}
     fns = {"kernel": bench_kernel, "plant": bench_plant, "study": lambda: bench_study(out),
            "codec": bench_codec, "link": bench_link, "log": lambda: bench_log(out),
-           "gains": lambda: bench_gains(out),
+           "gains": lambda: bench_gains(out), "rt": bench_rt,
            "hil": lambda: bench_hil(out, args.hil_duration, tuple(float(r) for r in args.hil_rates.split(",")))}
     for s in suites:
         print(f"== {s}", flush=True)
