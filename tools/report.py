@@ -221,6 +221,12 @@ def build_report(paths: list[str], out: Path, *, summaries: dict | None = None, 
         # the same-run bare spin loop (measured by the controller before its loop)
         rep["timing"]["spin_baseline_lateness_us"] = cs["spin_baseline_us"]
         rep["timing"]["lateness_ratio_to_spin"] = cs.get("lateness_ratio_to_spin")
+    if cs.get("host"):
+        # host CPU steal and load during the session: a VM's steal shows up as lateness
+        rep["timing"]["host"] = cs["host"]
+    if cs.get("fresh_measurements") is not None:
+        f, st = cs["fresh_measurements"], cs.get("stale_measurements", 0)
+        rep["timing"]["stale_measurements_pct"] = 100.0 * st / (f + st) if (f + st) else None
     if (summaries.get("drive") or {}).get("rt_granted"):
         rep["rt_granted_drive"] = summaries["drive"]["rt_granted"]
     stats = {}
