@@ -636,7 +636,13 @@ class DriveNode:
 
     # ---------------------------------------------------------------- commands
     def _on_command(self, d) -> None:
-        rx = d.rx_ns
+        # "command received" is its arrival at this node's socket: the kernel's receive time
+        # stamp (CLOCK_REALTIME, moved to the monotonic clock), not the moment this loop got
+        # round to draining it (it may have been integrating the next period meanwhile)
+        ts = d.timestamp
+        rx = int(ts * 1e9) - (time.time_ns() - time.monotonic_ns()) if ts and ts > 0.0 else d.rx_ns
+        if rx > d.rx_ns or rx <= 0:
+            rx = d.rx_ns
         if self.state != DriveState.RUNNING:
             self.ignored_commands += 1
             return
@@ -752,9 +758,12 @@ class DriveNode:
     def _sample_and_send(self, t_event_ns: int, fresh_status: bool) -> None:
         y1, y2 = self.plant.sample()
         c = self._pos_counter = (self._pos_counter + 1) & 0xF
+        # "sent" is when the frame is handed to the bus: on loopback the controller can receive
+        # and answer before this send call returns, so the time after it would bias the RTT
+        t_send = time.monotonic_ns()
         self._send("position", counter=c, y1_m=y1, y2_m=y2)
         sent = time.monotonic_ns()
-        self._pos_sent_ns[c] = sent
+        self._pos_sent_ns[c] = t_send
         self._pos_k[c] = self.plant.k
         turnaround = sent - t_event_ns
         self.turnaround_ns.append(turnaround)
