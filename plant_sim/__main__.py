@@ -42,7 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--x0", default=None, help="initial state a,b,c,d,e (m, m/s, m, m/s, A); default Section 5.6")
     ap.add_argument("--u-limit", default="24", help="drive voltage limit, V (default 24)")
     ap.add_argument("--bitrate", default="1000000", help="CAN bit rate for the bus-load figures, bit/s (default 1000000)")
-    ap.add_argument("--watchdog-ms", default="50", help="no voltage_cmd for this long while RUNNING -> SAFE; 0 disables (default 50)")
+    ap.add_argument("--watchdog-ms", default=None,
+                    help="no voltage_cmd for this long while RUNNING -> SAFE; 0 disables (default 50 in real time, "
+                         "1000 in lockstep: a wall-clock watchdog on simulated time must ride out host stalls)")
     ap.add_argument("--no-xi-x", action="store_true", help="turn off the unmodelled dynamics (27)")
     ap.add_argument("--no-xi-y", action="store_true", help="turn off the output disturbance (28)")
     ap.add_argument("--log", default=None, help="MCAP file of /plant/truth, /drive/link, /events")
@@ -98,7 +100,8 @@ def parse_config(argv: list[str] | None = None):
         _fail("--bitrate", f"{a.bitrate!r} is not an integer")
     if not 10_000 <= bitrate <= 1_000_000:
         _fail("--bitrate", f"{a.bitrate!r}: classic CAN runs 10000..1000000 bit/s")
-    wd = _positive_float("--watchdog-ms", a.watchdog_ms, allow_zero=True)
+    wd_default = "1000" if a.mode == "lockstep" else "50"
+    wd = _positive_float("--watchdog-ms", a.watchdog_ms if a.watchdog_ms is not None else wd_default, allow_zero=True)
     max_s = _positive_float("--max-seconds", a.max_seconds) if a.max_seconds is not None else None
     cpus = None
     if a.cpu is not None:

@@ -158,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
         ctrl_argv += ["--phase-us", f"{args.phase_us:g}"]
     if args.spin_us is not None:
         ctrl_argv += ["--spin-us", f"{args.spin_us:g}"]
+    if args.position_timeout_ms is not None:
+        ctrl_argv += ["--position-timeout-ms", f"{args.position_timeout_ms:g}"]
     if args.scenario:
         ctrl_argv += ["--scenario", args.scenario]
     if args.setpoint:
@@ -267,6 +269,8 @@ def register(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--phase-us", type=float, default=None, help="controller: SYNC-to-compute phase, us")
     ap.add_argument("--spin-us", type=float, default=None,
                     help="controller: spin this long before each deadline instead of sleeping, us")
+    ap.add_argument("--position-timeout-ms", type=float, default=None,
+                    help="controller: SAFE after this long without a fresh position (default 50 real time, 1000 lockstep)")
     ap.add_argument("--scenario", default=None, help="set-point scenario file (JSON)")
     ap.add_argument("--setpoint", default=None, help="set-point profile, e.g. '0:0,2:0.1' (see firmware_py.scenario)")
     ap.add_argument("--x0", default=None, help="initial plant state a,b,c,d,e (default: 5.6)")
