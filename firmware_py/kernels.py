@@ -99,12 +99,11 @@ class SampledKernel:
         self._y_r = np.zeros(p)
         self._u_r = 0.0
         self._x_r_per_m = gf.x_r_per_m.copy()
-        self._C = gf.C.copy()
         self.reference_m = 0.0
         # the state shift of one metre of set-point: x_r in the controller's coordinates, u_r
         T = self._T_xhat[:, : nz - 1]
         self._shift_per_m = np.append(np.linalg.lstsq(T, self._x_r_per_m, rcond=None)[0], gf.u_r_per_m)
-        self._y_r_per_m = self._C @ self._x_r_per_m
+        self._y_r_per_m = gf.C @ self._x_r_per_m
         self._shift = np.zeros(nz)
         self._zeta_tmp = np.zeros(nz)
         self._dr_z = np.zeros(nz)

@@ -347,6 +347,7 @@ class Node:
         self.rings = [self.timing_ring, self.ctrl_ring, self.events]
         self.trec = self.timing_ring.record()
         self.crec = self.ctrl_ring.record()
+        self._c_xhat = self.crec["xhat"]
         # in-process copy of every /timing row, for the summary (chunks of 64k rows)
         self._hist_chunks: list[np.ndarray] = [np.zeros((65536, self.timing_ring.width), np.int64)]
         self._hist_n = 0
@@ -355,6 +356,23 @@ class Node:
             from firmware_py.mcaplog import LoggerProcess
             self.logger = LoggerProcess(self.cfg.log, self.rings, self._metadata()).start()
             self._unpin_logger()
+
+    def _control_step(self, t_k: float) -> float:
+        """The control law of one sample instant, shared by both loops: the set-point r(t_k),
+        the estimate for t_k into the /controller row, the kernel step. Returns u (V)."""
+        kernel = self.kernel
+        kernel.set_reference(self.profile.value(t_k))
+        np.copyto(self._c_xhat, kernel.estimate())
+        return kernel.step(self._y).item(0)
+
+    def _fill_controller_row(self, t_k: float, u_v: float, u_prev_v: float) -> None:
+        """The rest of the /controller row (t_s, y, u, u_dot, sigma), after the command is out."""
+        crec = self.crec
+        crec["t_s"][0] = t_k
+        np.copyto(crec["y"], self._y)
+        crec["u"][0] = u_v
+        crec["u_dot"][0] = (u_v - u_prev_v) / self.gf.h
+        crec["sigma"][0] = self.kernel.sigma.item(0) if self.kernel.n_s else 0.0
 
     def _unpin_logger(self) -> None:
         """The logger was spawned after the affinity was set: give it the other cores."""
@@ -503,7 +521,7 @@ class Node:
     # ------------------------------------------------------------------ real time
     def _loop_realtime(self) -> None:
         cfg = self.cfg
-        sup, link, kernel = self.sup, self.link, self.kernel
+        sup, link = self.sup, self.link
         h, phase, spin = self.h_ns, self.phase_ns, self.spin_ns
         hf = self.gf.h
         clockf = time.monotonic_ns
@@ -511,20 +529,11 @@ class Node:
         send = link.send_frame
         drain = link.drain
         sink = self._on_frame
-        profile = self.profile
-        y = self._y
-        u = kernel.u
-        sigma = kernel.sigma
-        n_s = kernel.n_s
-        xhat = kernel.xhat
-        estimate = kernel.estimate
-        set_ref = kernel.set_reference
-        step = kernel.step
+        control_step = self._control_step
+        fill_row = self._fill_controller_row
         tw = self.trec.words
         tring, cring = self.timing_ring, self.ctrl_ring
         trow, crow = self.trec.row, self.crec.row
-        c_t, c_y, c_x = self.crec["t_s"], self.crec["y"], self.crec["xhat"]
-        c_u, c_ud, c_s = self.crec["u"], self.crec["u_dot"], self.crec["sigma"]
         log_on = self._log_enabled
         hist = self._hist_append
         hb_every = max(1, int(round(self.rate_hz / HEARTBEAT_HZ)))
@@ -589,21 +598,13 @@ class Node:
                 # sample instant on the deadline grid: after skipped deadlines the set-point
                 # and the logged time follow the wall clock, as the drive's plant does
                 t_k = (k - k_first) * hf
-                set_ref(profile.value(t_k))
-                estimate()
-                np.copyto(c_x, xhat)
-                step(y)
+                uk = control_step(t_k)
                 t_c = clockf()
-                send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=u.item(0))
+                send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=uk)
                 t_d = clockf()
                 io += t_d - t_c
                 age = t_c - self._pos_arrival_ns
-                uk = u.item(0)
-                c_t[0] = t_k
-                np.copyto(c_y, y)
-                c_u[0] = uk
-                c_ud[0] = (uk - u_prev) / hf
-                c_s[0] = sigma.item(0) if n_s else 0.0
+                fill_row(t_k, uk, u_prev)
                 u_prev = uk
                 if log_on:
                     cring.write(crow)
@@ -668,18 +669,14 @@ class Node:
     # ------------------------------------------------------------------ lockstep
     def _loop_lockstep(self) -> None:
         cfg = self.cfg
-        sup, link, kernel = self.sup, self.link, self.kernel
+        sup, link = self.sup, self.link
         hf = self.gf.h
         clockf = time.monotonic_ns
         send = link.send_frame
         recv = link.recv
-        profile = self.profile
-        y, u, sigma, n_s, xhat = self._y, kernel.u, kernel.sigma, kernel.n_s, kernel.xhat
         tw = self.trec.words
         tring, cring = self.timing_ring, self.ctrl_ring
         trow, crow = self.trec.row, self.crec.row
-        c_t, c_y, c_x = self.crec["t_s"], self.crec["y"], self.crec["xhat"]
-        c_u, c_ud, c_s = self.crec["u"], self.crec["u_dot"], self.crec["sigma"]
         log_on = self._log_enabled
         enable = VoltageFlags.ENABLE
         n_run_max = int(round(self.duration_s * self.rate_hz)) if self.duration_s else -1
@@ -719,19 +716,11 @@ class Node:
             if self._pos_new:
                 if sup.state == S.RUNNING:
                     t_k = k_run * hf
-                    kernel.set_reference(profile.value(t_k))
-                    kernel.estimate()
-                    np.copyto(c_x, xhat)
-                    kernel.step(y)
+                    uk = self._control_step(t_k)
                     t_c = clockf()
-                    send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=u.item(0))
+                    send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=uk)
                     end = clockf()
-                    uk = u.item(0)
-                    c_t[0] = t_k
-                    np.copyto(c_y, y)
-                    c_u[0] = uk
-                    c_ud[0] = (uk - u_prev) / hf
-                    c_s[0] = sigma.item(0) if n_s else 0.0
+                    self._fill_controller_row(t_k, uk, u_prev)
                     u_prev = uk
                     arr = self._pos_arrival_ns
                     tw[0] = wake

@@ -85,7 +85,6 @@ def realize(method: str, A: np.ndarray, B: np.ndarray, C: np.ndarray, gains: dic
     A = np.asarray(A, float)
     B = np.asarray(B, float)
     C = np.asarray(C, float)
-    n, m, p = A.shape[0], B.shape[1], C.shape[0]
     if method not in METHODS:
         raise ValueError(f"method {method!r} is unknown; valid: {', '.join(METHODS)}")
     try:

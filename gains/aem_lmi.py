@@ -231,7 +231,7 @@ class AemProblem:
         self.n_solves = 0
 
     def _regions(self, X, Y1, P3, Y2, d):
-        A, B, C, n = self.A, self.B, self.C, self.n
+        A, B, C = self.A, self.B, self.C
         out = []
         for reg, Pv, AP in ((self.opts.ctrl_region, X, A @ X - B @ Y1), (self.opts.obs_region, P3, P3 @ A - Y2 @ C)):
             if reg is None:
@@ -311,7 +311,6 @@ class PrintedProblem:
         self.A, self.B, self.C, self.opts = A, B, C, opts
         n, m, p = A.shape[0], B.shape[1], C.shape[0]
         self.n = n
-        I, I_p, Z = np.eye(n), np.eye(p), np.zeros
         self.args = (n, m, p)
 
     def solve(self, alpha: float, eps1: float, eps2: float, solver: str = "CLARABEL") -> AemSolution:

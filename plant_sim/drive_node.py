@@ -39,16 +39,15 @@ import json
 import math
 import os
 import platform
-import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
 from firmware_py.link import Link, open_link, parse_bus_spec
 from firmware_py.logring import EventRing, Field, PLANT_FIELDS, Ring
-from firmware_py.protocol import (DEFAULT_DRIVE_NODE_ID, FRAMES, PROTOCOL, DriveFlags, DriveState,
+from firmware_py.protocol import (DEFAULT_DRIVE_NODE_ID, FRAMES, DriveFlags, DriveState,
                                   DriveStateRequest, VoltageFlags, frame_bits, frame_time_s,
                                   quantize_position_m, quantize_positions)
 from firmware_py.protocol import SYNC as SYNC_FRAME

@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 from firmware_py.gainfile import validate
-from gains.ackermann import ackermann
 from gains.baselines import (EIGS_31, OBS_POLES, SLIDING_POLES, SMO_POLES, design, lqr, luenberger, place,
                              pole_placement_K, sliding_surface, smo_basis, smo_L1)
 from gains.paper import K_SMC, L_LUENBERGER, POLES_55, smo_null_space_basis

@@ -1,5 +1,4 @@
 """Specification of gains.search: Algorithm 1, the fast search, rho from Proposition 2."""
-import math
 
 import numpy as np
 import pytest

@@ -158,7 +158,7 @@ def simulate_continuous(gain_files: Sequence[GainFile], *, duration_s: float = 5
     """
     B = len(gain_files)
     model = plant_model_of(gain_files[0])
-    A, Bm, C = np.asarray(model.A), np.asarray(model.B), np.asarray(model.C)
+    Bm, C = np.asarray(model.B), np.asarray(model.C)
     from plant_sim.integrator import feature_weights
 
     Wp = feature_weights(model, disturbances)          # plant: rows x(5), u, sign(2), cubes(2)

@@ -8,8 +8,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from firmware_py.gainfile import GainFileError, load_gain_file
 from plant_sim.disturbances import DisturbanceConfig
 from tools.metrics import control_metrics
