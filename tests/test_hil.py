@@ -162,10 +162,13 @@ def test_sigkill_of_the_controller_trips_the_drive_watchdog_and_logs_stay_readab
     assert summary["watchdog_trips"] >= 1 and summary["final_state"] in ("SAFE", "STOPPED")
     clog = read_mcap(tmp_path / "controller.mcap")  # its logger finished the file after the kill
     assert len(clog["/timing"]) > 500
-    t = clog["/timing"]
-    # at most about 1 s of log lost: the last record is within ~1 s of the drive's last command
+    # at most about 1 s of log lost: the drive cycles only on SYNC, so its last /drive/link row
+    # marks the controller's last tick; the controller's last logged tick is within 1 s of it
+    # (both stamps are CLOCK_MONOTONIC, one clock for every process of this machine)
     dlink = read_mcap(tmp_path / "drive.mcap")["/drive/link"]
     assert len(dlink) > 500
+    lost_ns = int(dlink["t_ns"].max()) - int(clog["/timing"]["t_ns"].max())
+    assert lost_ns < 1_000_000_000, lost_ns
 
 
 @pytest.mark.skipif(not os.path.exists("/sys/class/net/vcan0"),
