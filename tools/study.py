@@ -10,7 +10,7 @@ from pathlib import Path
 
 from firmware_py.gainfile import GainFileError, load_gain_file
 from plant_sim.disturbances import DisturbanceConfig
-from tools.metrics import control_metrics
+from tools.metrics import chattering, control_metrics, energy
 from tools.offline import simulate_continuous, simulate_sampled
 
 METHODS = ("sf-smc", "lqr-smo", "aem-dsmc", "pole-placement")
@@ -143,8 +143,7 @@ def run(args: argparse.Namespace) -> int:
             sub = max(1, int(round(args.rate * args.substeps / rate)))
             tr2 = simulate_sampled([g2[m] for m in order], duration_s=args.duration, substeps=sub,
                                    switching=sw, progress=not args.quiet, disturbances=dist)
-            doc["rate_sweep"][f"{rate:g}"] = {m: {"energy": control_metrics(t.t_s, t.x, t.xhat, t.u_v)["energy"],
-                                                   "chattering": control_metrics(t.t_s, t.x, t.xhat, t.u_v)["chattering"]}
+            doc["rate_sweep"][f"{rate:g}"] = {m: {"energy": energy(t.t_s, t.u_v), "chattering": chattering(t.t_s, t.u_v)}
                                               for m, t in zip(order, tr2)}
         print("\nEnergy E_T (V^2 s) against the control rate (plant step fixed):")
         print("| rate Hz | " + " | ".join(METHODS) + " |\n|---|" + "---|" * len(METHODS))
