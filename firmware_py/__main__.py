@@ -30,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=None, help="seconds of RUNNING (default: the scenario's, else until a signal)")
     ap.add_argument("--switching", choices=["sign", "projected"], default="sign")
     ap.add_argument("--phase-us", type=float, default=None, help="SYNC to step delay, us (default 200, < h/2)")
+    ap.add_argument("--sync-wait", choices=["spin", "block"], default="spin",
+                    help="the sync window: poll for the position (spin, default) or sleep in select until "
+                         "it comes (block: lets a drive on the same core run)")
     ap.add_argument("--spin-us", type=float, default=None, help="spin margin before each deadline, us (default max(300, h/4))")
     ap.add_argument("--log", default=None, help="MCAP output file")
     ap.add_argument("--summary", default=None, help="JSON summary written at exit")
@@ -49,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     cfg = NodeConfig(bus=a.bus, gains=a.gains, rate_hz=a.rate, mode=a.mode, duration_s=a.duration,
-                     switching=a.switching, phase_us=a.phase_us, spin_us=a.spin_us, log=a.log,
+                     switching=a.switching, phase_us=a.phase_us, sync_wait=a.sync_wait, spin_us=a.spin_us, log=a.log,
                      summary=a.summary, scenario=a.scenario, setpoint=a.setpoint, rt=a.rt, cpu=a.cpu,
                      baseline_s=a.baseline_s, wait_drive_s=a.wait_drive_s,
                      position_timeout_ms=a.position_timeout_ms, heartbeat_timeout_ms=a.heartbeat_timeout_ms)

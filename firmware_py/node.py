@@ -75,6 +75,7 @@ S = ControllerState
 NODE_ID = 2
 HEARTBEAT_HZ = 10
 DEFAULT_PHASE_FRACTION = 0.4
+MAX_PHASE_FRACTION = 0.8
 """the sync window, as a fraction of the period: the longest the tick waits for this SYNC's position"""
 DEFAULT_SPIN_US = 200.0
 EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
@@ -95,6 +96,7 @@ class NodeConfig:
     duration_s: float | None = None  # None: the scenario's, else until a signal
     switching: str = "sign"
     phase_us: float | None = None  # None: DEFAULT_PHASE_FRACTION * h
+    sync_wait: str = "spin"  # the sync window: "spin" (poll) or "block" (sleep in select)
     spin_us: float | None = None  # None: max(200 us, h/4), at most h
     log: str | None = None
     summary: str | None = None
@@ -221,8 +223,12 @@ class Node:
             phase_us = DEFAULT_PHASE_FRACTION * h_us
         else:
             phase_us = cfg.phase_us
-            if not 0 <= phase_us < h_us / 2:
-                raise ConfigError(f"--phase-us {phase_us:g}: must be >= 0 and < h/2 = {h_us / 2:g} us at {self.rate_hz:g} Hz")
+            if not 0 <= phase_us <= MAX_PHASE_FRACTION * h_us:
+                raise ConfigError(f"--phase-us {phase_us:g}: must be >= 0 and <= {MAX_PHASE_FRACTION:g} h = "
+                                  f"{MAX_PHASE_FRACTION * h_us:g} us at {self.rate_hz:g} Hz (the command must "
+                                  f"still reach the drive before the next SYNC)")
+        if cfg.sync_wait not in ("spin", "block"):
+            raise ConfigError(f"--sync-wait {cfg.sync_wait!r}: must be spin or block")
         # default margin: 300 us, or h/4 at low rates: after a long sleep the vCPU of this VM
         # can take more than 300 us to run again when the host is busy
         spin_us = max(DEFAULT_SPIN_US, h_us / 4) if cfg.spin_us is None else cfg.spin_us
@@ -419,7 +425,7 @@ class Node:
         self._install_signals()
         self._cpu_start = _cpu_times()
         self.rt_info = rt.apply_rt(cfg.rt, cpu=cfg.cpu, period_ns=self.h_ns, spin_ns=self.spin_ns,
-                                   phase_ns=self.phase_ns if cfg.mode == "realtime" else 0)
+                                   phase_ns=self.phase_ns if cfg.mode == "realtime" and cfg.sync_wait == "spin" else 0)
         if cfg.mode == "lockstep":
             self.rt_info.setdefault("notes", []).append("lockstep: deadlines do not apply")
         self.events = None
@@ -433,16 +439,6 @@ class Node:
             self.rt_info["echo_filter"] = install_echo_filter(
                 self.link, also_drop=(PROTOCOL.arbitration_id(DRIVE_STATUS),))
             self.event("note", "link open", bus=self.bus_spec, echo_filter=self.rt_info["echo_filter"])
-            if cfg.baseline_s > 0 and cfg.mode == "realtime":
-                # under SCHED_OTHER: a bare spin loop under SCHED_FIFO would be RT-throttled
-                fifo = "sched_fifo" in self.rt_info["granted"]
-                if fifo:
-                    rt.set_fifo(False)
-                self.baseline_ns = clock.measure_spin_baseline(self.rate_hz, max(100, int(cfg.baseline_s * self.rate_hz)))
-                if fifo:
-                    rt.set_fifo(True)
-                self.event("baseline", "bare spin loop, same run", rate_hz=self.rate_hz,
-                           lateness_us=clock.percentiles_us(self.baseline_ns))
             self.kernel.reset()
             # before the drive is asked to run: a first collection costs 6-60 ms here, and the
             # drive's 50 ms watchdog starts when it enters RUNNING
@@ -515,8 +511,28 @@ class Node:
         self._flush_events()
         if sup.state != S.ARMED:
             return False
+        self._measure_baseline()
         self._send_request(DriveStateRequest.RUNNING)
         return True
+
+    def _measure_baseline(self) -> None:
+        """The bare spin loop the session's lateness is compared with, measured in the same
+        run on the same core, once the drive is up and idle (its boot, imports and JIT, would
+        otherwise load the machine during the baseline only), just before RUNNING."""
+        cfg = self.cfg
+        if not (cfg.baseline_s > 0 and cfg.mode == "realtime"):
+            return
+        # under SCHED_OTHER: a bare spin loop under SCHED_FIFO would be RT-throttled
+        fifo = "sched_fifo" in self.rt_info["granted"]
+        if fifo:
+            rt.set_fifo(False)
+        self.baseline_ns = clock.measure_spin_baseline(self.rate_hz, max(100, int(cfg.baseline_s * self.rate_hz)))
+        if fifo:
+            rt.set_fifo(True)
+        # what queued meanwhile (drive heartbeats) is taken now, with fresh receive times
+        self.link.drain(self._on_frame)
+        self.event("baseline", "bare spin loop, same run, drive idle", rate_hz=self.rate_hz,
+                   lateness_us=clock.percentiles_us(self.baseline_ns))
 
     # ------------------------------------------------------------------ real time
     def _loop_realtime(self) -> None:
@@ -528,6 +544,8 @@ class Node:
         sleep_until = clock.sleep_until
         send = link.send_frame
         drain = link.drain
+        recv = link.recv
+        block = cfg.sync_wait == "block"
         sink = self._on_frame
         control_step = self._control_step
         fill_row = self._fill_controller_row
@@ -574,6 +592,12 @@ class Node:
                 t_io = clockf()
                 if (self._pos_new and self._pos_arrival_ns >= wake) or t_io >= t_phase:
                     break
+                if block:
+                    # yield the core until a frame comes (the drive, when it shares this
+                    # core, runs now) or the window closes
+                    f = recv((t_phase - t_io) * 1e-9)
+                    if f is not None:
+                        sink(f)
             t_b = t_io
             io = t_a - wake
             if self._pos_new:

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rate", default="1000", help="control rate, Hz (default 1000)")
     ap.add_argument("--trigger", default="sync", help="sync | free: sample on SYNC or on the drive's own timer (realtime)")
     ap.add_argument("--substeps", default="10", help="RK4 steps per control period (default 10)")
+    ap.add_argument("--integrator", default="auto",
+                    help="numpy | compiled | auto: the RK4 of the offline study (bit-equal to it) or its "
+                         "numba-compiled twin (~50x cheaper); auto = numpy in lockstep, compiled in real time")
     ap.add_argument("--x0", default=None, help="initial state a,b,c,d,e (m, m/s, m, m/s, A); default Section 5.6")
     ap.add_argument("--u-limit", default="24", help="drive voltage limit, V (default 24)")
     ap.add_argument("--bitrate", default="1000000", help="CAN bit rate for the bus-load figures, bit/s (default 1000000)")
@@ -52,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-seconds", default=None, help="stop after this many wall-clock seconds")
     ap.add_argument("--cpu", default=None,
                     help="CPU list to pin the drive to, e.g. 0 or 0,1 (keep it off the controller's core)")
+    ap.add_argument("--logger-cpu", default=None,
+                    help="CPU list for the drive's log writer process (default: the drive's CPUs)")
     ap.add_argument("--rt", choices=("auto", "off"), default="auto",
                     help="auto: SCHED_FIFO in real time where the OS grants it (the drive never spins); off")
     return ap
@@ -103,20 +108,29 @@ def parse_config(argv: list[str] | None = None):
     wd_default = "1000" if a.mode == "lockstep" else "50"
     wd = _positive_float("--watchdog-ms", a.watchdog_ms if a.watchdog_ms is not None else wd_default, allow_zero=True)
     max_s = _positive_float("--max-seconds", a.max_seconds) if a.max_seconds is not None else None
-    cpus = None
-    if a.cpu is not None:
-        import os
-        try:
-            cpus = tuple(sorted({int(c) for c in a.cpu.split(",")}))
-        except ValueError:
-            _fail("--cpu", f"{a.cpu!r}: expected CPU numbers like 0 or 0,1")
-        avail = os.sched_getaffinity(0)
-        if not set(cpus) <= avail:
-            _fail("--cpu", f"{a.cpu!r}: this process may run on CPUs {sorted(avail)} only")
+    cpus = _cpu_list("--cpu", a.cpu)
+    logger_cpus = _cpu_list("--logger-cpu", a.logger_cpu)
+    if a.integrator not in ("auto", "numpy", "compiled"):
+        _fail("--integrator", f"{a.integrator!r}: must be auto, numpy or compiled")
     return DriveConfig(bus=a.bus, mode=a.mode, rate_hz=rate, trigger=a.trigger, substeps=substeps, x0=x0,
                        u_limit_v=u_limit, bitrate=bitrate, watchdog_ms=wd, xi_x=not a.no_xi_x,
                        xi_y=not a.no_xi_y, log_path=a.log, summary_path=a.summary, max_seconds=max_s,
-                       cpus=cpus, rt=a.rt)
+                       cpus=cpus, logger_cpus=logger_cpus, rt=a.rt, integrator=a.integrator)
+
+
+def _cpu_list(flag: str, text: str | None) -> tuple | None:
+    """'0' or '0,1' -> (0,) or (0, 1), checked against this process's allowed CPUs."""
+    if text is None:
+        return None
+    import os
+    try:
+        cpus = tuple(sorted({int(c) for c in text.split(",")}))
+    except ValueError:
+        _fail(flag, f"{text!r}: expected CPU numbers like 0 or 0,1")
+    avail = os.sched_getaffinity(0)
+    if not set(cpus) <= avail:
+        _fail(flag, f"{text!r}: this process may run on CPUs {sorted(avail)} only")
+    return cpus
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -110,7 +110,10 @@ class DriveConfig:
     max_seconds: float | None = None
     node_id: int = DEFAULT_DRIVE_NODE_ID
     cpus: tuple | None = None  # CPU affinity of the drive (and its logger), None: the OS's choice
+    logger_cpus: tuple | None = None  # the logger's own affinity, None: as the drive's
     rt: str = "auto"  # "auto": SCHED_FIFO (below the controller's priority) in real time; "off"
+    integrator: str = "auto"  # "numpy" (BatchRK4), "compiled" (CompiledRK4), "auto": numpy in
+    # lockstep (bit-equal to the offline study), compiled in real time (~50x cheaper a period)
 
     def validate(self) -> None:
         """:raises ValueError: naming the offending parameter and what would be valid."""
@@ -118,6 +121,8 @@ class DriveConfig:
             raise ValueError(f"mode {self.mode!r}: must be lockstep or realtime")
         if self.rt not in ("auto", "off"):
             raise ValueError(f"rt {self.rt!r}: must be auto or off")
+        if self.integrator not in ("auto", "numpy", "compiled"):
+            raise ValueError(f"integrator {self.integrator!r}: must be auto, numpy or compiled")
         if self.trigger not in ("sync", "free"):
             raise ValueError(f"trigger {self.trigger!r}: must be sync or free")
         if self.trigger == "free" and self.mode != "realtime":
@@ -145,6 +150,12 @@ class DriveConfig:
     def disturbances(self) -> DisturbanceConfig:
         return DisturbanceConfig(xi_x_enabled=self.xi_x, xi_y_enabled=self.xi_y)
 
+    def integrator_used(self) -> str:
+        """The RK4 implementation this run uses ("auto" resolved)."""
+        if self.integrator != "auto":
+            return self.integrator
+        return "numpy" if self.mode == "lockstep" else "compiled"
+
 
 # --------------------------------------------------------------------------- the plant
 
@@ -158,10 +169,18 @@ class DrivePlant:
     """
 
     def __init__(self, h_s: float, substeps: int = 10, x0=X0_DEFAULT, u_limit_v: float = 24.0,
-                 disturbances: DisturbanceConfig | None = None, model: LinearModel = PAPER_MODEL):
+                 disturbances: DisturbanceConfig | None = None, model: LinearModel = PAPER_MODEL,
+                 integrator: str = "numpy"):
         self.h_s = float(h_s)
         self.cfg = disturbances if disturbances is not None else DisturbanceConfig()
-        self.rk = BatchRK4(model, self.cfg, h_s=self.h_s, substeps=substeps, batch=1)
+        if integrator == "compiled":
+            from plant_sim.compiled_rk4 import CompiledRK4  # numba: imported only where used
+            self.rk = CompiledRK4(model, self.cfg, h_s=self.h_s, substeps=substeps)
+        elif integrator == "numpy":
+            self.rk = BatchRK4(model, self.cfg, h_s=self.h_s, substeps=substeps, batch=1)
+        else:
+            raise ValueError(f"integrator {integrator!r}: must be numpy or compiled")
+        self.integrator = integrator
         self.C_T = np.ascontiguousarray(np.asarray(model.C).T)
         self.x0 = np.asarray(x0, float).reshape(1, 5).copy()
         self.u_limit_v = float(u_limit_v)
@@ -319,7 +338,8 @@ class DriveNode:
         self.h_s = config.h_s
         self.h_ns = int(round(1e9 / config.rate_hz))
         self.lockstep = config.mode == "lockstep"
-        self.plant = DrivePlant(self.h_s, config.substeps, config.x0, config.u_limit_v, config.disturbances())
+        self.plant = DrivePlant(self.h_s, config.substeps, config.x0, config.u_limit_v, config.disturbances(),
+                                integrator=config.integrator_used())
         self.plant.lockstep_grid = self.lockstep or config.trigger == "free"
         self.wd_ns = int(round(config.watchdog_ms * 1e6))
         # flags and counters
@@ -413,6 +433,13 @@ class DriveNode:
             self._link_row = self._linkr.record()
             from firmware_py.mcaplog import LoggerProcess
             self._logger = LoggerProcess(cfg.log_path, self._rings, self._metadata()).start()
+            if cfg.logger_cpus and self._logger.pid:
+                # e.g. when the drive shares the controller's core: the log encoder must not
+                # compete there (under SCHED_OTHER it would take CFS slices from a spinning loop)
+                try:
+                    os.sched_setaffinity(self._logger.pid, cfg.logger_cpus)
+                except OSError as e:
+                    self._event("note", f"logger affinity not set: {e}")
         else:
             self._link_row = _PlainRecord(LINK_FIELDS)
         self._event("boot", "drive node up", pid=os.getpid(), mode=cfg.mode, trigger=cfg.trigger)
@@ -439,7 +466,8 @@ class DriveNode:
         return {"node": "drive", "bus": cfg.bus, "rate_hz": cfg.rate_hz, "mode": cfg.mode,
                 "trigger": cfg.trigger if not self.lockstep else "command", "bitrate": cfg.bitrate,
                 "x0": list(cfg.x0), "disturbances": cfg.disturbances().as_dict(),
-                "u_limit_v": cfg.u_limit_v, "substeps": cfg.substeps, "watchdog_ms": cfg.watchdog_ms,
+                "u_limit_v": cfg.u_limit_v, "substeps": cfg.substeps,
+                "integrator": cfg.integrator_used(), "watchdog_ms": cfg.watchdog_ms,
                 "node_id": cfg.node_id, "pid": os.getpid(), "cpus": sorted(os.sched_getaffinity(0)),
                 "versions": {"python": platform.python_version(), "numpy": np.__version__,
                              "python-can": can.__version__}}
@@ -879,7 +907,8 @@ class DriveNode:
             "exit_reason": self.exit_reason or self._stop_reason or "",
             "rt_granted": getattr(self, "rt_granted", {}),
             "final_state": self.state.name,
-            "config": {**{k: v for k, v in asdict(cfg).items()}, "x0": list(cfg.x0)},
+            "config": {**{k: v for k, v in asdict(cfg).items()}, "x0": list(cfg.x0),
+                       "integrator": self.plant.integrator},
             "cycles": self.cycles,
             "k": self.plant.k,
             "sim_time_s": self.plant.t_s,

@@ -393,6 +393,8 @@ def test_sigterm_finishes_log_and_summary_and_exits_0(drive):
     (["--u-limit", "40"], "--u-limit"),
     (["--trigger", "free", "--mode", "lockstep"], "--trigger"),
     (["--bus", "pcan:1"], "--bus"),
+    (["--integrator", "fortran"], "--integrator"),
+    (["--logger-cpu", "99"], "--logger-cpu"),
 ])
 def test_bad_arguments_are_refused_in_one_line_naming_the_flag(args, flag):
     argv = ["--bus", "virtual:x"] + args if "--bus" not in args else args

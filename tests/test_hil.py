@@ -197,3 +197,41 @@ def test_lockstep_set_point_session_equals_the_offline_run_with_the_same_profile
     assert np.max(np.abs(truth["x"] - ref.x)) < 1e-9
     # and the second mass is on its way to the last set-point (slowest closed-loop pole -0.5 1/s)
     assert 0.05 < truth["x"][-1, 2] < 0.11
+
+
+def test_the_core_layout_is_shared_on_a_small_host_at_1khz_and_split_above():
+    from tools.hil import SHARED_MAX_RATE_HZ, resolve_cores
+    assert resolve_cores("auto", 2, 1000.0) == "shared"
+    assert resolve_cores("auto", 1, 5000.0) == "shared"          # no other core to split onto
+    assert resolve_cores("auto", 2, SHARED_MAX_RATE_HZ * 2) == "split"
+    assert resolve_cores("auto", 8, 1000.0) == "split"            # a real RT box has cores to spare
+    assert resolve_cores("split", 2, 1000.0) == "split" and resolve_cores("shared", 8, 5000.0) == "shared"
+
+
+def test_split_layout_session_runs_and_records_its_layout(tmp_path):
+    """The default on this 2-CPU host is the shared layout (the real-time test above); the
+    split one, with the controller's spinning sync window, must work as well."""
+    rc = dsmc(["hil", "--duration", "1", "--out", str(tmp_path), "--bus", allocate_session_bus(), "--cores", "split",
+               "--baseline-s", "0.2", "--position-timeout-ms", "2000", "--no-offline"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["session_run"]["cores"] == "split" and rep["session_run"]["sync_wait"] == "spin"
+    assert rep["records_dropped"] == 0 and rep["timing"]["ticks"] > 900
+    drive = json.loads((tmp_path / "drive.json").read_text())
+    assert drive["config"]["integrator"] == "compiled"
+    assert set(drive["config"]["cpus"]).isdisjoint(rep["rt_granted"].get("affinity", [-1]))
+
+
+def test_the_spin_baseline_is_measured_with_the_drive_up_before_running(tmp_path):
+    rc = dsmc(["hil", "--duration", "0.5", "--out", str(tmp_path), "--bus", allocate_session_bus(),
+               "--baseline-s", "0.3", "--position-timeout-ms", "2000", "--no-offline"])
+    assert rc == 0
+    ev = read_mcap(tmp_path / "controller.mcap").events
+    order = [e.get("to") if e["kind"] == "state" else e["kind"] for e in ev if e["kind"] in ("state", "baseline")]
+    assert order.index("ARMED") < order.index("baseline") < order.index("RUNNING"), order
+    rep = json.loads((tmp_path / "report.json").read_text())
+    if (os.cpu_count() or 1) <= 2:
+        assert rep["session_run"]["cores"] == "shared" and rep["session_run"]["sync_wait"] == "block"
+        drive = json.loads((tmp_path / "drive.json").read_text())
+        assert drive["config"]["cpus"] == rep["rt_granted"]["affinity"]
+        assert "rt off" in str(drive["rt_granted"]["sched_fifo"])

@@ -218,7 +218,7 @@ def test_a_gain_file_for_another_rate_exits_2_naming_the_rate(tmp_path):
 def test_a_bad_option_exits_2_with_one_line(tmp_path):
     r = run_node(["--bus", "nonsense:x", "--gains", GAINS])
     assert r.returncode == 2 and "--bus" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = run_node(["--bus", allocate_session_bus(), "--gains", GAINS, "--phase-us", "600"])
+    r = run_node(["--bus", allocate_session_bus(), "--gains", GAINS, "--phase-us", "900"])
     assert r.returncode == 2 and "--phase-us" in r.stderr
 
 

@@ -126,6 +126,17 @@ def bench_plant() -> dict:
         for _ in range(2000):
             rk.advance(x, u)
         res[f"rk4_substep_ns_batch{batch}"] = (time.perf_counter_ns() - t0) / 20000
+    from plant_sim.compiled_rk4 import CompiledRK4
+
+    rk = CompiledRK4(h_s=1e-3, substeps=10)
+    x = np.array([[0.4, 0.05, 0.2, -0.07, 0.0]])
+    u = np.zeros(1)
+    t0 = time.perf_counter_ns()
+    for _ in range(2000):
+        rk.advance(x, u)
+    # the real-time drive's integrator: a whole 1 ms period (10 substeps) per call
+    res["compiled_rk4_period_ns"] = (time.perf_counter_ns() - t0) / 2000
+    res["numpy_rk4_period_ns"] = res["rk4_substep_ns_batch1"] * 10
     return res
 
 
@@ -172,9 +183,9 @@ def _stale_pct(rep: dict) -> float | None:
 
 
 def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> dict:
-    """Real-time sessions of the paper's AEM-DSMC at each rate; the plant step is held at
-    0.1 ms (substeps = 10 kHz / rate), the 1 kHz default, so that the drive's work per period
-    shrinks with the period as a real drive's would not need to."""
+    """Real-time sessions of the paper's AEM-DSMC at each rate, in the layout `dsmc hil`
+    picks (--cores auto), with 10 RK4 substeps per period at every rate (the drive's
+    compiled RK4 costs ~3 us a period)."""
     res = {}
     for rate in rates:
         d = out / f"hil_{rate:g}hz"
@@ -187,9 +198,9 @@ def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> 
             from gains.paper import paper_gain_files
 
             write_gain_file(paper_gain_files(rate)["aem-dsmc"], gains)
-        sub = max(1, int(round(10000 / rate)))
+        sub = 10
         r = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--gains", str(gains), "--duration",
-                            f"{duration_s:g}", "--out", str(d), "--no-offline", "--baseline-s", f"{duration_s:g}",
+                            f"{duration_s:g}", "--out", str(d), "--baseline-s", f"{duration_s:g}",
                             "--substeps", str(sub)], capture_output=True, text=True)
         rep = json.loads((d / "report.json").read_text()) if (d / "report.json").exists() else {}
         t = rep.get("timing", {})
@@ -200,6 +211,8 @@ def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> 
                            "spin_baseline_lateness_us": t.get("spin_baseline_lateness_us"),
                            "lateness_ratio_to_spin": t.get("lateness_ratio_to_spin"),
                            "stale_pct": _stale_pct(rep),
+                           "cores": rep.get("session_run", {}).get("cores"),
+                           "offline_ratio": rep.get("offline_ratio"),
                            "host": (rep.get("nodes", {}).get("controller", {}) or {}).get("host"),
                            "records_dropped": rep.get("records_dropped")}
     return res

@@ -19,6 +19,29 @@ from pathlib import Path
 
 HEARTBEAT_TIMEOUT_S = 20.0
 
+SHARED_MAX_RATE_HZ = 1000.0
+"""--cores auto: above this rate one core cannot hold both nodes (a tick ~100 us, the
+drive's turn ~100 us and the udp sends do not fit in one period)"""
+SHARED_SPIN_FRACTION = 0.5
+"""--cores shared: the controller sleeps to d - h/2, then spins: the drive does the rest of
+its cycle in the sleep, and the wake-up has half a period to come (the vCPU of an idle core
+can take several hundred us), while the busy share stays under the SCHED_FIFO limit"""
+
+
+def resolve_cores(choice: str, ncpu: int, rate_hz: float) -> str:
+    """The node layout: "shared" (drive and controller on one core) or "split".
+
+    Why shared on a small VM: this host gives the VM about 1.5 CPUs. One busy vCPU sees
+    ~2 % steal, two busy vCPUs ~27 % (measured with two spinning processes), and steal
+    is what made positions stale and wake-ups late. On one core, with the controller
+    SCHED_FIFO and the drive SCHED_OTHER, the drive runs exactly while the controller
+    waits for the position and sleeps, so the tick is never preempted."""
+    if choice != "auto":
+        return choice
+    if ncpu < 2:
+        return "shared"
+    return "shared" if ncpu <= 2 and rate_hz <= SHARED_MAX_RATE_HZ else "split"
+
 
 def default_gain_file() -> Path:
     return Path(__file__).resolve().parent.parent / "gains" / "paper-aem-dsmc-1000hz.json"
@@ -142,8 +165,22 @@ def run(args: argparse.Namespace) -> int:
                   "--summary", str(out / "drive.json"), "--u-limit", f"{gf.u_max_v:g}",
                   "--max-seconds", f"{args.duration * 20 + 120:g}"]
     ncpu = os.cpu_count() or 1
-    if ncpu >= 2:
-        # keep the drive off the controller's core (the controller pins itself to the last one)
+    cores = resolve_cores(args.cores, ncpu, rate) if args.mode == "realtime" else "split"
+    sync_wait = args.sync_wait or ("block" if cores == "shared" else "spin")
+    spin_us = args.spin_us
+    if spin_us is None and cores == "shared":
+        spin_us = SHARED_SPIN_FRACTION * 1e6 / rate
+    if cores == "shared":
+        # the drive on the controller's core (the controller pins itself to the last one),
+        # its log writer on the others, where the controller's goes too
+        drive_argv += ["--cpu", str(ncpu - 1)]
+        if ncpu >= 2:
+            drive_argv += ["--logger-cpu", ",".join(str(c) for c in range(ncpu - 1))]
+        # SCHED_OTHER under the SCHED_FIFO controller: the drive runs exactly when the
+        # controller yields (the sync window, the sleep before the spin), never inside a tick
+        drive_argv += ["--rt", "off"]
+    else:
+        # keep the drive off the controller's core
         drive_argv += ["--cpu", ",".join(str(c) for c in range(ncpu - 1))]
     if args.no_xi_x:
         drive_argv.append("--no-xi-x")
@@ -154,10 +191,11 @@ def run(args: argparse.Namespace) -> int:
     ctrl_argv = [py, "-m", "firmware_py", "--bus", bus, "--gains", gains, "--rate", f"{rate:g}",
                  "--mode", args.mode, "--duration", f"{args.duration:g}", "--switching", args.switching,
                  "--log", str(out / "controller.mcap"), "--summary", str(out / "controller.json")]
+    ctrl_argv += ["--sync-wait", sync_wait]
     if args.phase_us is not None:
         ctrl_argv += ["--phase-us", f"{args.phase_us:g}"]
-    if args.spin_us is not None:
-        ctrl_argv += ["--spin-us", f"{args.spin_us:g}"]
+    if spin_us is not None:
+        ctrl_argv += ["--spin-us", f"{spin_us:g}"]
     if args.position_timeout_ms is not None:
         ctrl_argv += ["--position-timeout-ms", f"{args.position_timeout_ms:g}"]
     if args.scenario:
@@ -179,8 +217,10 @@ def run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    result: dict = {"bus": bus, "mode": args.mode, "rate_hz": rate, "gains": gains, "duration_s": args.duration}
-    print(f"dsmc hil: {args.mode} session at {rate:g} Hz on {bus}, gains {Path(gains).name}, {args.duration:g} s")
+    result: dict = {"bus": bus, "mode": args.mode, "rate_hz": rate, "gains": gains, "duration_s": args.duration,
+                    "cores": cores, "sync_wait": sync_wait, "spin_us": spin_us}
+    print(f"dsmc hil: {args.mode} session at {rate:g} Hz on {bus}, gains {Path(gains).name}, {args.duration:g} s"
+          + (f", cores {cores}" if args.mode == "realtime" else ""))
     t_start = time.monotonic()
     exit_code = 0
     try:
@@ -267,6 +307,12 @@ def register(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--switching", choices=("sign", "projected"), default="sign")
     ap.add_argument("--substeps", type=int, default=10, help="plant RK4 steps per control period (default 10)")
     ap.add_argument("--phase-us", type=float, default=None, help="controller: SYNC-to-compute phase, us")
+    ap.add_argument("--cores", choices=["auto", "split", "shared"], default="auto",
+                    help="split: the drive off the controller's core; shared: both on one core, the "
+                         "drive running while the controller waits; auto (default): shared on a host "
+                         f"with 2 CPUs or fewer up to {SHARED_MAX_RATE_HZ:g} Hz, else split (README, HIL)")
+    ap.add_argument("--sync-wait", choices=["spin", "block"], default=None,
+                    help="controller's sync window (default: spin with split cores, block with shared)")
     ap.add_argument("--spin-us", type=float, default=None,
                     help="controller: spin this long before each deadline instead of sleeping, us")
     ap.add_argument("--position-timeout-ms", type=float, default=None,
