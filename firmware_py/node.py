@@ -4,7 +4,8 @@ Real-time tick k (docs/hil.md "Real time"), deadlines d_k = t0 + k h of `time.mo
 
     sleep to d_k - spin, drain (outside the tick), spin to d_k    lateness = wake - d_k
     send SYNC (sync_count = k mod 256)
-    poll (non-blocking drain) until this SYNC's position has arrived or d_k + phase passes
+    poll (non-blocking drain; --sync-wait block: sleep in select between polls) until this
+    SYNC's position has arrived or d_k + phase passes
                                              (the sync window; phase default 0.4 h)
     take the newest POSITION                 fresh if it arrived after this
                                              SYNC went out, else stale (counted; the kernel
@@ -40,7 +41,7 @@ DRIVE_HEARTBEAT (and anything malformed, to be counted) reach python-can.
 
 Real-time measures (firmware_py/rt.py) are applied before the logger is spawned; SCHED_FIFO
 is reset on fork and the logger is moved off the loop's core. The same-run spin baseline is
-measured under SCHED_OTHER before the session. Exit codes: 0 done (duration or signal), 2 bad
+measured under SCHED_OTHER once the drive is up and idle, just before RUNNING. Exit codes: 0 done (duration or signal), 2 bad
 input (raised before `run`), 3 ended in a fault (SAFE, no drive, never RUNNING).
 
 Summaries are computed from the same per-tick rows that go to /timing (`timing_summary`

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 
@@ -39,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rate", default="1000", help="control rate, Hz (default 1000)")
     ap.add_argument("--trigger", default="sync", help="sync | free: sample on SYNC or on the drive's own timer (realtime)")
     ap.add_argument("--substeps", default="10", help="RK4 steps per control period (default 10)")
-    ap.add_argument("--integrator", default="auto",
+    ap.add_argument("--integrator", choices=("auto", "numpy", "compiled"), default="auto",
                     help="numpy | compiled | auto: the RK4 of the offline study (bit-equal to it) or its "
                          "numba-compiled twin (~50x cheaper); auto = numpy in lockstep, compiled in real time")
     ap.add_argument("--x0", default=None, help="initial state a,b,c,d,e (m, m/s, m, m/s, A); default Section 5.6")
@@ -110,8 +111,6 @@ def parse_config(argv: list[str] | None = None):
     max_s = _positive_float("--max-seconds", a.max_seconds) if a.max_seconds is not None else None
     cpus = _cpu_list("--cpu", a.cpu)
     logger_cpus = _cpu_list("--logger-cpu", a.logger_cpu)
-    if a.integrator not in ("auto", "numpy", "compiled"):
-        _fail("--integrator", f"{a.integrator!r}: must be auto, numpy or compiled")
     return DriveConfig(bus=a.bus, mode=a.mode, rate_hz=rate, trigger=a.trigger, substeps=substeps, x0=x0,
                        u_limit_v=u_limit, bitrate=bitrate, watchdog_ms=wd, xi_x=not a.no_xi_x,
                        xi_y=not a.no_xi_y, log_path=a.log, summary_path=a.summary, max_seconds=max_s,
@@ -122,7 +121,6 @@ def _cpu_list(flag: str, text: str | None) -> tuple | None:
     """'0' or '0,1' -> (0,) or (0, 1), checked against this process's allowed CPUs."""
     if text is None:
         return None
-    import os
     try:
         cpus = tuple(sorted({int(c) for c in text.split(",")}))
     except ValueError:

@@ -5,11 +5,11 @@ plants share one numpy call; for the drive's single plant its cost is numpy's pe
 overhead, 17 calls per RK4 step, 110-200 us per 1 ms period at 10 substeps. That was the
 largest item in the drive's cycle (handler p50 340-500 us, #4 notes), it kept a core busy
 and so invited the host's CPU steal, and it left positions stale. Compiled, the same
-period costs ~1-2 us (`dsmc bench --only plant`).
+period costs ~3 us (`dsmc bench --only plant`: 3.1 us against 198 us).
 
 Same model, same weights (`feature_weights`: A, B and the terms of (27)), same step rule
 (n = ceil(|duration| / dt_max) equal steps, a period is `substeps` steps), so the two agree
-to rounding (a test holds them to 1e-12 relative over a period). Only the order of the
+to rounding (1e-14 over 1000 periods; tests/test_compiled_rk4.py holds them to 1e-11). Only the order of the
 floating-point operations differs, which is why lockstep sessions, which must equal the
 offline study to 1e-9 through a sign function, keep `BatchRK4`.
 """

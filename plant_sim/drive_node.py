@@ -467,7 +467,7 @@ class DriveNode:
                 "trigger": cfg.trigger if not self.lockstep else "command", "bitrate": cfg.bitrate,
                 "x0": list(cfg.x0), "disturbances": cfg.disturbances().as_dict(),
                 "u_limit_v": cfg.u_limit_v, "substeps": cfg.substeps,
-                "integrator": cfg.integrator_used(), "watchdog_ms": cfg.watchdog_ms,
+                "integrator": self.plant.integrator, "watchdog_ms": cfg.watchdog_ms,
                 "node_id": cfg.node_id, "pid": os.getpid(), "cpus": sorted(os.sched_getaffinity(0)),
                 "versions": {"python": platform.python_version(), "numpy": np.__version__,
                              "python-can": can.__version__}}

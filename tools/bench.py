@@ -198,7 +198,7 @@ def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> 
             from gains.paper import paper_gain_files
 
             write_gain_file(paper_gain_files(rate)["aem-dsmc"], gains)
-        sub = 10
+        sub = 10  # RK4 substeps per period at every rate
         r = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--gains", str(gains), "--duration",
                             f"{duration_s:g}", "--out", str(d), "--baseline-s", f"{duration_s:g}",
                             "--substeps", str(sub)], capture_output=True, text=True)

@@ -38,9 +38,8 @@ def resolve_cores(choice: str, ncpu: int, rate_hz: float) -> str:
     waits for the position and sleeps, so the tick is never preempted."""
     if choice != "auto":
         return choice
-    if ncpu < 2:
-        return "shared"
-    return "shared" if ncpu <= 2 and rate_hz <= SHARED_MAX_RATE_HZ else "split"
+    # one CPU: there is nothing to split onto
+    return "shared" if ncpu < 2 or (ncpu == 2 and rate_hz <= SHARED_MAX_RATE_HZ) else "split"
 
 
 def default_gain_file() -> Path:
