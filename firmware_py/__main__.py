@@ -33,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sync-wait", choices=["spin", "block"], default="spin",
                     help="the sync window: poll for the position (spin, default) or sleep in select until "
                          "it comes (block: lets a drive on the same core run)")
+    ap.add_argument("--late", choices=["predict", "hold"], default="predict", dest="late_policy",
+                    help="no position for this SYNC in the window: step on the observer's prediction and "
+                         "correct the state exactly when it comes a tick late (predict, default), or "
+                         "step on the newest old one (hold)")
     ap.add_argument("--spin-us", type=float, default=None, help="spin margin before each deadline, us (default max(300, h/4))")
     ap.add_argument("--log", default=None, help="MCAP output file")
     ap.add_argument("--summary", default=None, help="JSON summary written at exit")
@@ -52,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     cfg = NodeConfig(bus=a.bus, gains=a.gains, rate_hz=a.rate, mode=a.mode, duration_s=a.duration,
-                     switching=a.switching, phase_us=a.phase_us, sync_wait=a.sync_wait, spin_us=a.spin_us, log=a.log,
+                     switching=a.switching, phase_us=a.phase_us, sync_wait=a.sync_wait, late_policy=a.late_policy,
+                     spin_us=a.spin_us, log=a.log,
                      summary=a.summary, scenario=a.scenario, setpoint=a.setpoint, rt=a.rt, cpu=a.cpu,
                      baseline_s=a.baseline_s, wait_drive_s=a.wait_drive_s,
                      position_timeout_ms=a.position_timeout_ms, heartbeat_timeout_ms=a.heartbeat_timeout_ms)
@@ -66,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     lat, ex = s.get("lateness_us", {}), s.get("exec_us", {})
     sys.stderr.write(
         f"firmware_py: {s['exit_reason']}; ticks {s['ticks']}, steps {s['steps']}, overruns {s.get('overruns', 0)}, "
-        f"stale {s['stale_measurements']}, lateness p50/p99/p999 {lat.get('p50')}/{lat.get('p99')}/{lat.get('p999')} us, "
+        f"stale {s['stale_measurements']} (predicted {s.get('predicted_steps', 0)}, corrected late "
+        f"{s.get('late_corrected', 0)}), lateness p50/p99/p999 {lat.get('p50')}/{lat.get('p99')}/{lat.get('p999')} us, "
         f"exec p50 {ex.get('p50')} us, log lost {s['log']['lost']}\n")
     return code
 

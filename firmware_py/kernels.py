@@ -111,6 +111,16 @@ class SampledKernel:
         self._r_x = np.zeros(len(self._x_r_per_m))
         self._x_r = np.zeros(len(self._x_r_per_m))
         self._xhat_dev = np.zeros(d.T_xhat.shape[0])
+        # late measurements (`step_predicted`, `correct_previous`): y = C T zeta predicts y_k
+        # in deviations; Gamma_y, Gamma_s and S_y carry a late y_k into the state
+        self._CT = np.ascontiguousarray(gf.C @ self._T_xhat)
+        self._Gamma_y = np.ascontiguousarray(d.Gamma_y)
+        self._Gamma_s = np.ascontiguousarray(d.Gamma_s)
+        self._S_y = np.ascontiguousarray(d.S_y) if ns else np.zeros((0, p))
+        self._c_wy, self._c_dy = np.zeros(p), np.zeros(p)
+        self._c_delta, self._c_delta_s, self._c_sum = np.zeros(nz), np.zeros(nz), np.zeros(nz)
+        self._c_sig_d, self._c_sigma, self._c_s, self._c_ds = (np.zeros(ns) for _ in range(4))
+        self._ref_moved = False
 
     # -- state handling (not on the hot path) -------------------------------------------------
     def reset(self, xhat0: np.ndarray | None = None, u0_v: float = 0.0) -> None:
@@ -145,6 +155,7 @@ class SampledKernel:
         self._r_x.fill(self.reference_m)
         np.multiply(self._x_r_per_m, self._r_x, out=self._x_r)
         self._u_r = self.gain_file.u_r_per_m * self.reference_m
+        self._ref_moved = True
 
     @property
     def zeta(self) -> np.ndarray:
@@ -159,18 +170,78 @@ class SampledKernel:
         numpy calls on preallocated buffers, and the saturation/quantization of the one
         scalar in Python floats (from CPython's float free list, never the allocator).
         """
+        np.subtract(y, self._y_r, out=self._bufs[self._cur][2])
+        return self._advance()
+
+    def step_predicted(self) -> np.ndarray:
+        """One control period without y_k (it has not arrived): the observer's own
+        prediction C x_hat(k|k-1) stands in for it, so the innovation is zero and the
+        observer runs open loop for this period instead of taking an old y for a new one.
+        If y_k comes later, `correct_previous(y_k)` makes the state what `step(y_k)` would
+        have made it. Returns `self.u`; allocation-free."""
+        b = self._bufs[self._cur]
+        np.dot(self._CT, b[1], out=b[2])
+        return self._advance()
+
+    def correct_previous(self, y: np.ndarray) -> bool:
+        """The late y_k (2,) m of the last step, which was `step_predicted` (or took a y
+        that turned out wrong): add to the state what y_k would have changed,
+
+            zeta(k+1) += Gamma_y (y_k - y_used) + Gamma_s (s(sigma_k) - s_used),
+            sigma_k = sigma_used + S_y (y_k - y_used)
+
+        which is exact, because the update is linear in (y, s) for a given zeta(k). The
+        command u(k+1) in the state is left alone: it has been sent, and the observer must
+        integrate the voltage actually applied. Must come before the next `set_reference`
+        (returns False and changes nothing if the set-point moved since the step) and before
+        the next step (after it the correction would have to pass through a sign).
+        Allocation-free."""
+        if self._ref_moved:
+            return False
+        prev = self._bufs[self._cur ^ 1]
+        w_y_used, s_used = prev[2], prev[4]
+        np.subtract(y, self._y_r, out=self._c_wy)
+        np.subtract(self._c_wy, w_y_used, out=self._c_dy)
+        np.dot(self._Gamma_y, self._c_dy, out=self._c_delta)
+        if self.n_s:
+            np.dot(self._S_y, self._c_dy, out=self._c_sig_d)
+            np.add(self.sigma, self._c_sig_d, out=self._c_sigma)
+            self._switch(self._c_sigma, self._c_s)
+            np.subtract(self._c_s, s_used, out=self._c_ds)
+            np.dot(self._Gamma_s, self._c_ds, out=self._c_delta_s)
+            np.add(self._c_delta, self._c_delta_s, out=self._c_sum)
+            np.copyto(self._c_delta, self._c_sum)
+            np.copyto(self.sigma, self._c_sigma)
+            np.copyto(s_used, self._c_s)
+        self._c_delta[self._u_index] = 0.0
+        zeta = self._bufs[self._cur][1]
+        np.add(zeta, self._c_delta, out=self._zeta_tmp)
+        np.copyto(zeta, self._zeta_tmp)
+        np.copyto(w_y_used, self._c_wy)
+        return True
+
+    def last_y(self, out: np.ndarray) -> np.ndarray:
+        """The y (2,) m the last step used (measured, or predicted, or corrected) into `out`."""
+        np.add(self._bufs[self._cur ^ 1][2], self._y_r, out=out)
+        return out
+
+    def _switch(self, sigma: np.ndarray, out: np.ndarray) -> None:
+        if self.switching == "sign":
+            np.sign(sigma, out=out)
+        else:
+            np.multiply(sigma, self._inv_width, out=self._sigma_scaled)
+            np.maximum(self._sigma_scaled, self._minus_ones, out=self._sigma_lo)
+            np.minimum(self._sigma_lo, self._ones, out=out)
+
+    def _advance(self) -> np.ndarray:
+        """The step from w = [zeta; y - y_r; .] of the current buffer (y part filled)."""
         w, _zeta, w_y, w_zy, w_s = self._bufs[self._cur]
         self._cur ^= 1
+        self._ref_moved = False
         nxt = self._bufs[self._cur]
-        np.subtract(y, self._y_r, out=w_y)
         if self.n_s:
             np.dot(self._S, w_zy, out=self.sigma)
-            if self.switching == "sign":
-                np.sign(self.sigma, out=w_s)
-            else:
-                np.multiply(self.sigma, self._inv_width, out=self._sigma_scaled)
-                np.maximum(self._sigma_scaled, self._minus_ones, out=self._sigma_lo)
-                np.minimum(self._sigma_lo, self._ones, out=w_s)
+            self._switch(self.sigma, w_s)
         zeta_next = nxt[1]
         np.dot(self._M, w, out=zeta_next)
         # the actuator: saturate to the drive's limit and quantize to the bus resolution, so

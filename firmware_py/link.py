@@ -36,6 +36,7 @@ from typing import Any, Callable, Iterable
 import can
 
 from .protocol import PROTOCOL, AliveTracker, Decoded, FrameDef, FrameError, Protocol
+from .udp_fastpath import RawFrame, UdpFastPath
 
 VALID_SPECS = ("socketcan:CHANNEL", "udp_multicast[:GROUP[:PORT]]", "udp_multicast:[IPV6]:PORT",
                "virtual:NAME", "auto")
@@ -280,6 +281,8 @@ class Link:
         self._tx_counter: dict[str, int] = {}
         self._buf = bytearray(8)
         self._closed = False
+        # python-can's udp_multicast wire format on the bus's own socket (None: python-can's path)
+        self.fast = UdpFastPath.for_bus(bus)
 
     # ---- send
     def send_frame(self, frame: str | FrameDef, *, counter: int | None = None, **values: Any) -> bool:
@@ -297,6 +300,15 @@ class Link:
 
     def send(self, arbitration_id: int, data: bytes | bytearray) -> bool:
         """Send raw bytes (fault injection, tests). :returns: False if the bus refused."""
+        fast = self.fast
+        if fast is not None:
+            try:
+                fast.send(arbitration_id, data)
+            except (OSError, ValueError):
+                self.stats.tx_errors += 1
+                return False
+            self.stats.frames_tx += 1
+            return True
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         try:
             self.bus.send(msg)
@@ -307,7 +319,7 @@ class Link:
         return True
 
     # ---- receive
-    def _accept(self, msg: can.Message) -> Decoded | None:
+    def _accept(self, msg: can.Message | RawFrame) -> Decoded | None:
         st = self.stats
         if msg.is_error_frame:
             st.bus_errors += 1
@@ -349,11 +361,15 @@ class Link:
     def _keep_bad(self, aid: int, data: Any, kind: str, message: str) -> None:
         self.bad_frames.append(BadFrame(time.monotonic_ns(), aid, bytes(data), kind, message))
 
-    def _recv_raw(self, timeout: float) -> can.Message | None:
+    def _recv_raw(self, timeout: float) -> can.Message | RawFrame | None:
         try:
+            if self.fast is not None:
+                return self.fast.recv(timeout)
             return self.bus.recv(timeout)
-        except can.CanError:
+        except (can.CanError, ValueError, OSError) as e:
             self.stats.bus_errors += 1
+            if isinstance(e, ValueError):
+                self._keep_bad(-1, b"", "bus_error", str(e))
             return None
 
     def drain(self, sink: Callable[[Decoded], Any] | list | None = None, *,
@@ -366,11 +382,14 @@ class Link:
         out: list = [] if sink is None else sink if isinstance(sink, list) else None
         n = 0
         errors = 0
+        fast = self.fast
         for _ in range(max_frames):
             try:
-                msg = self.bus.recv(0)
-            except can.CanError:
+                msg = fast.recv(0.0) if fast is not None else self.bus.recv(0)
+            except (can.CanError, ValueError, OSError) as e:
                 self.stats.bus_errors += 1
+                if isinstance(e, ValueError):
+                    self._keep_bad(-1, b"", "bus_error", str(e))
                 errors += 1
                 if errors > 16:
                     break

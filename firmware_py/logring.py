@@ -170,7 +170,8 @@ class ChannelSpec:
 TIMING_FIELDS = (Field("t_ns", "i8", unit="ns"), Field("deadline_ns", "i8", unit="ns"),
                  Field("lateness_ns", "i8", unit="ns"), Field("exec_ns", "i8", unit="ns"),
                  Field("io_ns", "i8", unit="ns"), Field("overrun", "i8"),
-                 Field("meas_age_ns", "i8", unit="ns"))
+                 Field("meas_age_ns", "i8", unit="ns"),
+                 Field("meas", "i8"))  # bits: 1 predicted (no y_k), 2 held (old y), 4 late y_(k-1) corrected
 CONTROLLER_FIELDS = (Field("t_s", unit="s"), Field("y", length=2), Field("xhat", length=5),
                      Field("u"), Field("u_dot"), Field("sigma"))
 PLANT_FIELDS = (Field("t_s", unit="s"), Field("x", length=5), Field("xi_x", length=5),

@@ -63,12 +63,13 @@ import numpy as np
 
 from firmware_py import clock, rt
 from firmware_py.gainfile import GainFile, load_gain_file
+from firmware_py.echo_filter import install_echo_filter
 from firmware_py.kernels import make_kernel
 from firmware_py.link import Link, open_link, parse_bus_spec
 from firmware_py.logring import CONTROLLER_FIELDS, TIMING_FIELDS, EventRing, Ring
 from firmware_py.protocol import (CONTROLLER_HEARTBEAT, DRIVE_HEARTBEAT, DRIVE_STATE_REQUEST, DRIVE_STATUS,
                                   POSITION, PROTOCOL, SYNC, VOLTAGE_CMD, ControllerFlags, ControllerState,
-                                  DriveStateRequest, VoltageFlags)
+                                  DriveFlags, DriveStateRequest, VoltageFlags)
 from firmware_py.scenario import Profile, constant, load_scenario, parse_setpoint
 from firmware_py.supervisor import Supervisor
 
@@ -77,6 +78,9 @@ NODE_ID = 2
 HEARTBEAT_HZ = 10
 DEFAULT_PHASE_FRACTION = 0.4
 MAX_PHASE_FRACTION = 0.8
+LATE_POLICIES = ("predict", "hold")
+"""no y_k in the sync window: step on the observer's prediction and correct the state exactly
+when y_k comes one tick late (kernels.correct_previous), or hold: step on the newest y"""
 """the sync window, as a fraction of the period: the longest the tick waits for this SYNC's position"""
 DEFAULT_SPIN_US = 200.0
 EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
@@ -99,6 +103,7 @@ class NodeConfig:
     phase_us: float | None = None  # None: DEFAULT_PHASE_FRACTION * h
     sync_wait: str = "spin"  # the sync window: "spin" (poll) or "block" (sleep in select)
     spin_us: float | None = None  # None: max(200 us, h/4), at most h
+    late_policy: str = "predict"  # no y_k in the window: "predict" (and correct when it comes) or "hold"
     log: str | None = None
     summary: str | None = None
     scenario: str | None = None
@@ -112,82 +117,6 @@ class NodeConfig:
     position_timeout_ms: float | None = None  # None: 50 ms real time, 1000 ms lockstep
     safe_hold_ms: float = 100.0
     extra_metadata: dict = field(default_factory=dict)
-
-
-_SO_ATTACH_FILTER = 26
-_BPF_LDB_ABS, _BPF_JEQ, _BPF_JGE, _BPF_RET = 0x30, 0x15, 0x35, 0x06
-
-
-def _echo_filter_program(own_ids) -> list[tuple[int, int, int, int]]:
-    """Classic BPF: drop a python-can udp_multicast datagram whose arbitration id is one of
-    `own_ids`, accept everything else (and anything not laid out as expected).
-
-    python-can packs a frame as a msgpack map of 11 entries whose first two are "timestamp"
-    (a float64) and "arbitration_id", so the id starts at payload byte 35: a positive fixint
-    (< 128) or 0xcc + one byte (128..255). The filter sees the UDP header first (8 bytes).
-    """
-    base = 8
-    small = sorted(i for i in own_ids if i < 128)
-    big = sorted(i for i in own_ids if 128 <= i < 256)
-    # layout: 0..6 checks, then the small-id compares, ACCEPT, big branch, ACCEPT, DROP
-    n_small, n_big = len(small), len(big)
-    i_acc1 = 7 + n_small
-    i_big = i_acc1 + 1
-    i_acc2 = i_big + 1 + n_big
-    i_drop = i_acc2 + 1
-    prog = []
-
-    def emit(code, jt, jf, k):
-        prog.append((code, jt, jf, k))
-
-    def to(target):
-        return target - len(prog) - 1
-
-    emit(_BPF_LDB_ABS, 0, 0, base + 0)
-    emit(_BPF_JEQ, 0, to(i_acc1), 0x8B)  # a map of 11 entries
-    emit(_BPF_LDB_ABS, 0, 0, base + 11)
-    emit(_BPF_JEQ, 0, to(i_acc1), 0xCB)  # the timestamp is a float64
-    emit(_BPF_LDB_ABS, 0, 0, base + 35)
-    emit(_BPF_JEQ, to(i_big), 0, 0xCC)
-    emit(_BPF_JGE, to(i_acc1), 0, 0x80)
-    for i in small:
-        emit(_BPF_JEQ, to(i_drop), 0, i)
-    emit(_BPF_RET, 0, 0, 0xFFFFFFFF)
-    emit(_BPF_LDB_ABS, 0, 0, base + 36)
-    for i in big:
-        emit(_BPF_JEQ, to(i_drop), 0, i)
-    emit(_BPF_RET, 0, 0, 0xFFFFFFFF)
-    emit(_BPF_RET, 0, 0, 0)
-    assert len(prog) == i_drop + 1
-    return prog
-
-
-def install_echo_filter(link: Link, also_drop=()) -> str:
-    """Make the kernel drop this node's own frames on a udp_multicast bus, as SocketCAN does
-    by default (CAN_RAW_RECV_OWN_MSGS off), and the ids in `also_drop`, as a CAN controller's
-    acceptance filter would. Each frame received costs ~26 us of python-can recv inside the
-    tick (python-can's msgpack decoding and Message construction): the own SYNC and command
-    echoes and the drive's DRIVE_STATUS would be three per tick. The Link's own-id filter stays
-    as the second line. Returns what was done (for the session log); never raises.
-    """
-    import ctypes
-    import socket
-    import struct
-    from firmware_py.link import _udp_socket
-    sock = _udp_socket(link.bus)
-    if sock is None:
-        return "not a udp_multicast bus: nothing to do"
-    try:
-        ids = set(link.own_ids) | set(also_drop)
-        prog = _echo_filter_program(ids)
-        raw = b"".join(struct.pack("HBBI", *ins) for ins in prog)
-        buf = ctypes.create_string_buffer(raw, len(raw))
-        fprog = struct.pack("HL", len(prog), ctypes.addressof(buf))
-        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)  # the kernel copies it
-    except (OSError, struct.error, ValueError) as e:
-        return f"refused: {e}"
-    return (f"kernel BPF filter drops own ids {sorted(link.own_ids)} and acceptance-filters "
-            f"{sorted(set(also_drop))}")
 
 
 def _pow2_at_least(n: int) -> int:
@@ -230,6 +159,8 @@ class Node:
                                   f"still reach the drive before the next SYNC)")
         if cfg.sync_wait not in ("spin", "block"):
             raise ConfigError(f"--sync-wait {cfg.sync_wait!r}: must be spin or block")
+        if cfg.late_policy not in LATE_POLICIES:
+            raise ConfigError(f"--late {cfg.late_policy!r}: must be one of {', '.join(LATE_POLICIES)}")
         # default margin: 300 us, or h/4 at low rates: after a long sleep the vCPU of this VM
         # can take more than 300 us to run again when the host is busy
         spin_us = max(DEFAULT_SPIN_US, h_us / 4) if cfg.spin_us is None else cfg.spin_us
@@ -266,6 +197,11 @@ class Node:
         self.baseline_ns = np.zeros(0, np.int64)
         # measurement state, written by the frame sink
         self._y = np.zeros(2)
+        self._pos_sample = -1          # Position.sample_count of the newest position
+        self._y_late = np.zeros(2)     # y of the last (predicted) step, come late
+        self._late_new = False
+        self._pred_sample = -1         # sample_count awaited for a correction; -1 none
+        self._pos_alive = False        # a late position came (the drive is alive)
         self._pos_counter = 0
         self._pos_arrival_ns = -1
         self._pos_new = False
@@ -277,6 +213,8 @@ class Node:
         self.overruns = 0
         self.stale = 0
         self.fresh = 0
+        self.predicted = 0        # steps on the observer's prediction (no y_k in the window)
+        self.late_corrected = 0   # of those, corrected when y_k came in the next tick
         self.ticks = 0
         self.steps = 0
         self.stalls_logged = 0
@@ -307,9 +245,20 @@ class Node:
         f = d.frame
         if f is POSITION:
             v = d.values
+            sc = v["sample_count"]
+            if sc == self._pred_sample:
+                # y of the step that went on a prediction: kept for the correction at the
+                # start of the next tick, not taken as the newest measurement
+                self._y_late[0] = v["y1_m"]
+                self._y_late[1] = v["y2_m"]
+                self._late_new = True
+                self._pred_sample = -1
+                self._pos_alive = True
+                return
             y = self._y
             y[0] = v["y1_m"]
             y[1] = v["y2_m"]
+            self._pos_sample = sc
             self._pos_counter = d.counter
             ts = d.timestamp
             # the kernel's receive time stamp (CLOCK_REALTIME) moved to the monotonic clock;
@@ -364,19 +313,22 @@ class Node:
             self.logger = LoggerProcess(self.cfg.log, self.rings, self._metadata()).start()
             self._unpin_logger()
 
-    def _control_step(self, t_k: float) -> float:
+    def _control_step(self, t_k: float, predicted: bool = False) -> float:
         """The control law of one sample instant, shared by both loops: the set-point r(t_k),
-        the estimate for t_k into the /controller row, the kernel step. Returns u (V)."""
+        the estimate for t_k into the /controller row, the kernel step (on y, or on the
+        observer's prediction of it when y_k has not come). Returns u (V)."""
         kernel = self.kernel
         kernel.set_reference(self.profile.value(t_k))
         np.copyto(self._c_xhat, kernel.estimate())
+        if predicted:
+            return kernel.step_predicted().item(0)
         return kernel.step(self._y).item(0)
 
     def _fill_controller_row(self, t_k: float, u_v: float, u_prev_v: float) -> None:
         """The rest of the /controller row (t_s, y, u, u_dot, sigma), after the command is out."""
         crec = self.crec
         crec["t_s"][0] = t_k
-        np.copyto(crec["y"], self._y)
+        self.kernel.last_y(crec["y"])  # the y the step used (the prediction, on a predicted step)
         crec["u"][0] = u_v
         crec["u_dot"][0] = (u_v - u_prev_v) / self.gf.h
         crec["sigma"][0] = self.kernel.sigma.item(0) if self.kernel.n_s else 0.0
@@ -573,14 +525,22 @@ class Node:
             # the receive path after the sleep
             drain(sink)
 
+        # Which instant a position belongs to: a SYNC-triggered drive echoes the SYNC's count
+        # in Position.sample_count (exact); a free-running one does not (FREE_TRIGGER in its
+        # heartbeat), and then "fresh" falls back to "arrived after this SYNC went out"
+        by_sample = not (self._drive_flags & DriveFlags.FREE_TRIGGER)
+        predict = cfg.late_policy == "predict" and by_sample
+        kernel = self.kernel
         t0 = clockf() + 2 * h
         sup.entered_running(t0)
+        self._usage_start = rt.process_usage()
         self.t0_ns = t0
         k = 0
         tick = 0
         while True:
             d = t0 + k * h
             wake = sleep_until(d, spin, warm)
+            kk = k & 0xF
             send(SYNC, sync_count=k & 0xFF)
             t_a = clockf()
             # the sync window: poll without blocking until this SYNC's position is in, or
@@ -591,7 +551,9 @@ class Node:
             while True:
                 drain(sink)
                 t_io = clockf()
-                if (self._pos_new and self._pos_arrival_ns >= wake) or t_io >= t_phase:
+                if self._pos_new and (self._pos_sample == kk if by_sample else self._pos_arrival_ns >= wake):
+                    break
+                if t_io >= t_phase:
                     break
                 if block:
                     # yield the core until a frame comes (the drive, when it shares this
@@ -602,28 +564,46 @@ class Node:
             t_b = t_io
             io = t_a - wake
             if self._pos_new:
-                fresh = self._pos_arrival_ns >= wake
+                fresh = self._pos_sample == kk if by_sample else self._pos_arrival_ns >= wake
+                # the position watchdog counts any new position, fresh or late: the drive is alive
                 sup.on_position(True, t_b)
                 if sup.state == RUNNING:
                     self._have_pos = True
                 self._pos_new = False
             else:
                 fresh = False
+                if self._pos_alive:
+                    sup.on_position(True, t_b)
+            self._pos_alive = False
             st = sup.poll(t_b)
             age = -1
+            meas = 0
             if st == RUNNING and self._have_pos:
+                if self._late_new:
+                    # y of the last step, which went on a prediction, came one tick late:
+                    # the state becomes what that y would have made it (exact)
+                    self._late_new = False
+                    if kernel.correct_previous(self._y_late):
+                        self.late_corrected += 1
+                        meas = 4
+                pred = False
                 if fresh:
                     self.fresh += 1
                     self._last_stale = False
                 else:
                     self.stale += 1
                     self._last_stale = True
+                    pred = predict
+                    meas |= 1 if pred else 2
+                    if pred:
+                        self.predicted += 1
+                self._pred_sample = kk if pred else -1
                 if k_run == 0:
                     k_first = k
                 # sample instant on the deadline grid: after skipped deadlines the set-point
                 # and the logged time follow the wall clock, as the drive's plant does
                 t_k = (k - k_first) * hf
-                uk = control_step(t_k)
+                uk = control_step(t_k, pred)
                 t_c = clockf()
                 send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=uk)
                 t_d = clockf()
@@ -675,6 +655,7 @@ class Node:
             tw[4] = io
             tw[5] = skipped
             tw[6] = age
+            tw[7] = meas
             if log_on:
                 tring.write(trow)
             hist()
@@ -755,6 +736,7 @@ class Node:
                     tw[4] = end - t_c
                     tw[5] = 0
                     tw[6] = t_c - arr
+                    tw[7] = 0
                     if log_on:
                         cring.write(crow)
                         tring.write(trow)
@@ -827,10 +809,14 @@ class Node:
             "gains": {"path": self.gf.path, "sha256": self.gf.sha256, "method": self.gf.method},
             "switching": self.cfg.switching, "duration_s": self.duration_s,
             "steps": self.steps, "fresh_measurements": self.fresh, "stale_measurements": self.stale,
+            "late_policy": self.cfg.late_policy if self.cfg.mode == "realtime" else "",
+            "predicted_steps": self.predicted, "late_corrected": self.late_corrected,
             "rt_granted": self.rt_info.get("granted", {}), "rt": self.rt_info,
             "link": self.link.stats.as_dict() if self.link is not None else {},
             "drive_last_rtt_us": self._drive_rtt_us,
             "exit_reason": self.exit_reason, "host": host,
+            "process_while_running": rt.usage_between(getattr(self, "_usage_start", None),
+                                                      rt.process_usage(), len(rows)),
             "state_history": self.sup.history,
             "log": {"path": self.cfg.log, "rings": log_stats or {},
                     "dropped": sum(v.get("dropped", 0) for v in (log_stats or {}).values()),

@@ -83,6 +83,7 @@ class DriveFlags(enum.IntFlag):
     COUNTER_JUMP = 0x10
     LOCKSTEP = 0x20
     ENABLED = 0x40  # output stage enabled (voltage is applied)
+    FREE_TRIGGER = 0x80  # samples on its own timer: Position.sample_count is its k, not a SYNC's
 
 
 class ControllerFlags(enum.IntFlag):
@@ -309,6 +310,8 @@ DRIVE_STATE_REQUEST = FrameDef(
 POSITION = FrameDef(
     "position", "Position", 0x09, "drive", "drive", 8,
     (
+        Signal("sample_count", 12, 4, comment="low 4 bits of the sync_count of the SYNC this sample was taken "
+               "on (SYNC trigger), else of the drive's sample index k: which instant y belongs to"),
         _um("y1_m", 16, "measured output y1 (quantized to 1 um)"),
         _um("y2_m", 40, "measured output y2 (quantized to 1 um)"),
     ),

@@ -110,3 +110,20 @@ class XiX:
         out[..., 1] = self.s * (-0.002 * v1 - 0.00041 * np.sign(v1) - self.c_spring1 * y1**3 - spring2)
         out[..., 3] = self.s * (-0.0021 * v2 - 0.00241 * np.sign(v2) + spring2)
         return out
+
+    def into(self, x, out) -> None:
+        """The scalar form for one state: x (5,) -> out (5,) written in place (m/s^2 on
+        rows 2, 4). Why: the real-time drive logs xi_x every cycle, and the array form's
+        temporaries cost ~10 us there against ~1 us in Python floats; the values agree with
+        `__call__` to the last bit of the cubes (tests hold them to 1e-15 relative)."""
+        out[0] = out[2] = out[4] = 0.0
+        if not self.enabled:
+            out[1] = out[3] = 0.0
+            return
+        y1, v1, y2, v2 = float(x[0]), float(x[1]), float(x[2]), float(x[3])
+        d = y1 - y2
+        spring2 = self.c_spring2 * (d * d * d)
+        sv1 = 1.0 if v1 > 0.0 else (-1.0 if v1 < 0.0 else 0.0)
+        sv2 = 1.0 if v2 > 0.0 else (-1.0 if v2 < 0.0 else 0.0)
+        out[1] = self.s * (-0.002 * v1 - 0.00041 * sv1 - self.c_spring1 * (y1 * y1 * y1) - spring2)
+        out[3] = self.s * (-0.0021 * v2 - 0.00241 * sv2 + spring2)

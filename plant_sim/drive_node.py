@@ -29,7 +29,7 @@ Counters for the summary: frames tx/rx by name and dlc (bus load at `bitrate` vi
 `protocol.frame_bits`), link stats, round trips, watchdog trips, saturations.
 
 The drive imports only the declared-message border of firmware_py (protocol, link,
-logring, mcaplog), never the controller.
+logring, mcaplog, echo_filter, and rt's process-usage helpers), never the controller.
 """
 from __future__ import annotations
 
@@ -45,12 +45,14 @@ from typing import Any
 
 import numpy as np
 
+from firmware_py.echo_filter import install_echo_filter
 from firmware_py.link import Link, open_link, parse_bus_spec
 from firmware_py.logring import EventRing, Field, PLANT_FIELDS, Ring
 from firmware_py.protocol import (DEFAULT_DRIVE_NODE_ID, FRAMES, DriveFlags, DriveState,
                                   DriveStateRequest, VoltageFlags, frame_bits, frame_time_s,
                                   quantize_position_m, quantize_positions)
 from firmware_py.protocol import SYNC as SYNC_FRAME
+from firmware_py.rt import process_usage, usage_between
 from plant_sim.disturbances import DisturbanceConfig, XiX, xi_y, xi_y_at
 from plant_sim.integrator import BatchRK4
 from plant_sim.model import PAPER_MODEL, LinearModel
@@ -190,6 +192,7 @@ class DrivePlant:
         self.y_raw = np.zeros((1, 2))
         self.y = np.zeros((1, 2))
         self.row = np.zeros(14)
+        self._xi_row = self.row[6:11]  # a view: XiX.into writes the truth row's xi_x in place
         self._x_pred = np.zeros((1, 5))
         self._pred_s: float | None = None
         C = np.asarray(model.C)
@@ -263,7 +266,7 @@ class DrivePlant:
         if not self._row_done:
             r = self.row
             r[1:6] = self.x[0]
-            r[6:11] = self._xi_x(self.t_s, self.x[0])
+            self._xi_x.into(self.x[0], self._xi_row)
             self._row_done = True
         return self.row
 
@@ -344,6 +347,10 @@ class DriveNode:
         self.wd_ns = int(round(config.watchdog_ms * 1e6))
         # flags and counters
         self.flags = DriveFlags.LOCKSTEP if self.lockstep else DriveFlags(0)
+        self._sync_sampled = not self.lockstep and config.trigger == "sync"
+        if not self.lockstep and config.trigger == "free":
+            self.flags |= DriveFlags.FREE_TRIGGER
+        self._sample_count = 0  # Position.sample_count of the next sample (SYNC trigger: the SYNC's)
         self.saturated = False
         self.cycles = 0
         self.saturations = 0
@@ -379,6 +386,8 @@ class DriveNode:
         # time
         self._t_boot_ns = time.monotonic_ns()
         self._t_run_start_ns = 0
+        self._usage_start: dict | None = None  # process_usage() on first entering RUNNING
+        self._usage_cycles0 = 0
         self._running_wall_ns = 0
         self._t0_ns = 0                # real time: sample clock origin
         self._last_sample_us = 0       # real time SYNC: plant time of the last event, us
@@ -425,6 +434,9 @@ class DriveNode:
         self.rt_granted = self._apply_rt()
         if self.link is None:
             self.link = open_link(cfg.bus, cfg.node_id)
+        # the kernel drops the drive's own echoes (a position, sometimes twice, each cycle):
+        # one python-can recv less per cycle
+        self.echo_filter = install_echo_filter(self.link)
         if cfg.log_path:
             self._truth = Ring.create("/plant/truth", PLANT_FIELDS, 1 << 16)
             self._linkr = Ring.create("/drive/link", LINK_FIELDS, 1 << 16, time_field="t_ns")
@@ -442,7 +454,8 @@ class DriveNode:
                     self._event("note", f"logger affinity not set: {e}")
         else:
             self._link_row = _PlainRecord(LINK_FIELDS)
-        self._event("boot", "drive node up", pid=os.getpid(), mode=cfg.mode, trigger=cfg.trigger)
+        self._event("boot", "drive node up", pid=os.getpid(), mode=cfg.mode, trigger=cfg.trigger,
+                    echo_filter=self.echo_filter)
         gc.collect()
         gc.freeze()  # the objects made so far are never scanned again: short gen2 passes
         self._set_state(DriveState.IDLE, "boot complete")
@@ -588,6 +601,9 @@ class DriveNode:
         running = (DriveState.RUNNING, DriveState.SAFE)
         if new in running and old not in running:
             self._t_run_start_ns = now
+            if self._usage_start is None:
+                self._usage_start = process_usage()
+                self._usage_cycles0 = self.cycles
         elif old in running and new not in running and self._t_run_start_ns:
             self._running_wall_ns += now - self._t_run_start_ns
         self.state = new
@@ -726,6 +742,7 @@ class DriveNode:
             return
         rx = d.rx_ns
         t0 = time.monotonic_ns()
+        self._sample_count = d["sync_count"] & 0xF
         if not self._started:
             self._started = True
             self._t0_ns = rx
@@ -785,10 +802,11 @@ class DriveNode:
     def _sample_and_send(self, t_event_ns: int, fresh_status: bool) -> None:
         y1, y2 = self.plant.sample()
         c = self._pos_counter = (self._pos_counter + 1) & 0xF
+        sc = self._sample_count if self._sync_sampled else self.plant.k & 0xF
         # "sent" is when the frame is handed to the bus: on loopback the controller can receive
         # and answer before this send call returns, so the time after it would bias the RTT
         t_send = time.monotonic_ns()
-        self._send("position", counter=c, y1_m=y1, y2_m=y2)
+        self._send("position", counter=c, sample_count=sc, y1_m=y1, y2_m=y2)
         sent = time.monotonic_ns()
         self._pos_sent_ns[c] = t_send
         self._pos_k[c] = self.plant.k
@@ -906,6 +924,7 @@ class DriveNode:
             "node": "drive",
             "exit_reason": self.exit_reason or self._stop_reason or "",
             "rt_granted": getattr(self, "rt_granted", {}),
+            "echo_filter": getattr(self, "echo_filter", ""),
             "final_state": self.state.name,
             "config": {**{k: v for k, v in asdict(cfg).items()}, "x0": list(cfg.x0),
                        "integrator": self.plant.integrator},
@@ -922,6 +941,8 @@ class DriveNode:
             "rtt_us": _pct(self.rtt_ns),
             "turnaround_us": _pct(self.turnaround_ns),
             "handler_us": _pct(self.handler_ns),
+            "process_while_running": usage_between(self._usage_start, process_usage(),
+                                                   self.cycles - self._usage_cycles0),
             "bus_load_pct": load,
             "bus_load": {"bitrate": cfg.bitrate, "window_s": window_s,
                          "window": "simulated time" if self.lockstep else "wall time while running",

@@ -116,3 +116,14 @@ def test_xi_x_scale_and_switch():
     np.testing.assert_allclose(XiX(cfg=DisturbanceConfig(xi_x_scale=0.5))(0.0, x), 0.5 * full, rtol=1e-15)
     assert np.all(XiX(cfg=DisturbanceConfig(xi_x_enabled=False))(0.0, x) == 0.0)
     assert np.all(XiX(cfg=DisturbanceConfig(xi_x_scale=0.0))(0.0, x) == 0.0)
+
+
+def test_xi_x_scalar_form_equals_the_array_form():
+    """`XiX.into` (the drive's per-cycle form) gives the values of `__call__`."""
+    rng = np.random.default_rng(7)
+    for cfg in (DisturbanceConfig(), DisturbanceConfig(xi_x_scale=0.3), DisturbanceConfig(xi_x_enabled=False)):
+        xi = XiX(cfg=cfg)
+        out = np.full(5, np.nan)
+        for x in list(rng.normal(scale=0.5, size=(200, 5))) + [np.zeros(5)]:
+            xi.into(x, out)
+            np.testing.assert_allclose(out, xi(0.0, x), rtol=1e-15, atol=1e-18)

@@ -254,3 +254,83 @@ def test_estimate_is_in_plant_coordinates_also_with_a_set_point(files, method):
     # estimate() documents "x_hat in plant coordinates"; simulate_sampled's e = x - xhat relies on it
     k, x_eq, u_eq, us = _at_set_point(files[method])
     np.testing.assert_allclose(k.estimate(), x_eq, rtol=0, atol=1e-9)
+
+
+# ---- late measurements: step_predicted, then correct_previous when y_k comes
+
+
+def _trajectory_ys(gf, n=300, seed=3):
+    """Measurements of a closed loop run on the nominal plant, so the states are typical."""
+    rng = np.random.default_rng(seed)
+    k = make_kernel(gf)
+    k.reset()
+    x = np.array([0.4, 0.05, 0.2, -0.07, 0.0])
+    ys = []
+    for i in range(n):
+        y = gf.C @ x + rng.normal(scale=2e-4, size=2)
+        ys.append(y)
+        k.step(y)
+        x = x + 0.05 * (rng.normal(size=5) * 0.01)  # a wandering state, not a simulation
+    return ys
+
+
+@pytest.mark.parametrize("method, law", CASES)
+def test_a_late_measurement_makes_the_state_what_the_timely_one_would_have(files, method, law):
+    """step_predicted at k, then correct_previous(y_k): the state (not the command, which
+    was sent) equals that of step(y_k), and with the same command the runs stay equal."""
+    gf = files[method]
+    ys = _trajectory_ys(gf)
+    a, b = make_kernel(gf, switching=law), make_kernel(gf, switching=law)
+    a.reset()
+    b.reset()
+    late = set(range(5, 300, 7)) | {40, 41, 42}
+    for i, y in enumerate(ys):
+        if i - 1 in late:  # y_(i-1) comes in during tick i, before its step
+            assert a.correct_previous(ys[i - 1])
+            za, zb = a.zeta.copy(), b.zeta.copy()
+            np.testing.assert_allclose(za[:-1], zb[:-1], rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-10, atol=1e-12)
+            # the same command from here on: b takes a's (the one the drive applied)
+            b._bufs[b._cur][1][-1] = za[-1]
+        if i in late:
+            a.step_predicted()
+        else:
+            a.step(y)
+        b.step(y)
+        if i not in late:
+            np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+
+
+def test_a_predicted_step_takes_the_observers_own_output_estimate(files):
+    """For the linear method step_predicted equals step(C x_hat(k|k-1)): zero innovation."""
+    gf = files["pole-placement"]
+    a, b = make_kernel(gf, u_quantum_v=0.0), make_kernel(gf, u_quantum_v=0.0)
+    for k in (a, b):
+        k.reset(xhat0=np.array([0.3, 0.1, 0.2, 0.0, 0.0]))
+    for _ in range(20):
+        y_hat = gf.C @ b.estimate()
+        np.testing.assert_allclose(a.step_predicted(), b.step(y_hat).copy(), atol=1e-12)
+
+
+def test_a_correction_after_the_set_point_moved_is_refused(files):
+    k = make_kernel(files["aem-dsmc"])
+    k.reset()
+    k.step_predicted()
+    k.set_reference(0.1)
+    z = k.zeta.copy()
+    assert not k.correct_previous(np.array([0.1, 0.2]))
+    np.testing.assert_array_equal(k.zeta, z)
+
+
+@pytest.mark.parametrize("method, law", CASES)
+def test_predicted_steps_and_corrections_allocate_nothing(files, method, law):
+    k = make_kernel(files[method], switching=law)
+    k.reset()
+    y = np.array([0.1, -0.05])
+
+    def late_step(y):
+        k.step_predicted()
+        k.correct_previous(y)
+        k.step(y)
+
+    assert allocated_bytes(late_step, y, 5000) == (0, 0)

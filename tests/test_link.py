@@ -251,3 +251,79 @@ def test_socketcan_vcan0_carries_frames_between_two_links():
     finally:
         ctrl.close()
         drive.close()
+
+
+# ---- the udp_multicast fast path (firmware_py/udp_fastpath.py)
+
+@pytest.fixture
+def udp_pair():
+    spec = L.allocate_session_bus()
+    ctrl, drive = L.open_link(spec, CTRL), L.open_link(spec, DRIVE)
+    yield spec, ctrl, drive
+    ctrl.close()
+    drive.close()
+
+
+def test_the_fast_path_is_used_on_udp_multicast_and_not_elsewhere(udp_pair):
+    _, ctrl, drive = udp_pair
+    assert ctrl.fast is not None and drive.fast is not None
+    v = L.open_link(unique_virtual(), CTRL)
+    try:
+        assert v.fast is None
+    finally:
+        v.close()
+
+
+def test_fast_path_datagrams_equal_python_cans_for_every_frame(udp_pair):
+    """Byte for byte what python-can's pack_message sends, so any python-can node decodes it."""
+    from can.interfaces.udp_multicast.utils import pack_message
+    _, ctrl, _ = udp_pair
+    for name in P.FRAMES:
+        aid = P.PROTOCOL.arbitration_id(name)
+        for n in range(9):
+            data = bytes((7 * i + n) & 0xFF for i in range(n))
+            ref = pack_message(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
+            assert ctrl.fast.datagram(aid, data) == ref, (name, n)
+
+
+def test_fast_path_and_python_can_nodes_understand_each_other(udp_pair):
+    spec, ctrl, drive = udp_pair
+    plain = L.open_bus(spec)  # a plain python-can node on the same bus
+    try:
+        ctrl.send_frame("voltage_cmd", voltage_v=1.5, flags=P.VoltageFlags.ENABLE)
+        assert wait_for(lambda: (m := plain.recv(0.05)) is not None and m.arbitration_id ==
+                        P.PROTOCOL.arbitration_id("voltage_cmd") and m.timestamp > 0)
+        plain.send(can.Message(arbitration_id=P.PROTOCOL.arbitration_id("voltage_cmd"),
+                               data=P.PROTOCOL.encode("voltage_cmd", 5, voltage_v=-2.0), is_extended_id=False))
+        got = []
+        assert wait_for(lambda: drive.drain(got) or any(d.counter == 5 for d in got))
+        d = [d for d in got if d.counter == 5][0]
+        assert d["voltage_v"] == -2.0
+        # the kernel's receive time stamp (CLOCK_REALTIME), as python-can reports it
+        assert abs(d.timestamp - time.time()) < 5.0
+    finally:
+        plain.shutdown()
+
+
+def test_fast_path_counts_foreign_datagrams_and_never_raises(udp_pair):
+    import socket as S
+    spec, ctrl, drive = udp_pair
+    bs = L.parse_bus_spec(spec)
+    tx = S.socket(S.AF_INET, S.SOCK_DGRAM)
+    tx.setsockopt(S.IPPROTO_IP, S.IP_MULTICAST_TTL, 1)
+    tx.setsockopt(S.IPPROTO_IP, S.IP_MULTICAST_IF, S.inet_aton("127.0.0.1"))
+    import msgpack
+    try:
+        for junk in (b"\x00garbage", msgpack.packb({"arbitration_id": "x", "data": b""}),
+                     msgpack.packb({"data": b"12"}), msgpack.packb([1, 2, 3]),
+                     msgpack.packb({"arbitration_id": 0x2E, "data": 12})):
+            tx.sendto(junk, (bs.channel, bs.port))
+        ctrl.send_frame("voltage_cmd", voltage_v=1.0)
+        got = []
+        assert wait_for(lambda: drive.drain(got) or len(got) >= 1)
+        assert wait_for(lambda: drive.drain(got) is not None and drive.stats.bus_errors >= 5)
+        assert [d["voltage_v"] for d in got] == [1.0]
+        assert drive.stats.bus_errors == 5
+        assert all(b.kind == "bus_error" for b in drive.bad_frames)
+    finally:
+        tx.close()

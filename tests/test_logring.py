@@ -30,7 +30,7 @@ def make_ring():
 def test_rows_round_trip_exactly_including_int64_bit_patterns(make_ring):
     ring = make_ring("/timing", TIMING_FIELDS, 64)
     rec = ring.record()
-    values = [2**62 + 1, -1, 0, 1, 2**53 + 1, -(2**63), 2**63 - 1]  # not representable as f8
+    values = [2**62 + 1, -1, 0, 1, 2**53 + 1, -(2**63), 2**63 - 1, 5]  # not representable as f8
     rec.words[:] = values
     assert ring.write(rec.row)
     reader = Ring.attach(ring.name)

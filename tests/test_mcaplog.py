@@ -35,7 +35,7 @@ def rings():
 
 def _fill(timing_rec, ctrl_rec, k, rng_vals):
     t_ns = 1_000_000_000 + k * 1_000_000  # 1 kHz
-    timing_rec.words[:] = (t_ns, t_ns - 20_000, 20_000 + k % 97, 40_000 + k % 13, 9_000 + k % 7, k % 2, 120_000)
+    timing_rec.words[:] = (t_ns, t_ns - 20_000, 20_000 + k % 97, 40_000 + k % 13, 9_000 + k % 7, k % 2, 120_000, k % 3)
     ctrl_rec.row[0] = t_ns * 1e-9
     ctrl_rec.row[1:] = rng_vals[k]
 

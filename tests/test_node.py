@@ -42,22 +42,29 @@ def quantized(v: float) -> float:
 
 
 # --------------------------------------------------------------------------- scripted drive
-def scripted_drive(bus: str, mode: str, out: str, heartbeat_stop_s: float = -1.0, max_s: float = 60.0) -> None:
+def scripted_drive(bus: str, mode: str, out: str, heartbeat_stop_s: float = -1.0, max_s: float = 60.0,
+                   late_every: int = 0) -> None:
     """The drive's side of docs/hil.md, minus the physics. Writes `out` (JSON) at exit:
-    the commands received (answers_counter, voltage_v, flags) and counts."""
+    the commands received (answers_counter, voltage_v, flags) and counts.
+
+    Real time: the position of SYNC s is ys(s) (s the 8-bit sync_count) with sample_count
+    s mod 16; with `late_every` n, the position of every SYNC with s % n == 3 is held back and
+    sent when the next SYNC comes, just before that SYNC's own: one tick late."""
     link = open_link(bus, 1)
     state = DriveState.IDLE
     t_start = time.monotonic()
     next_hb = 0.0
     k = 0
     last_pos_counter = None
-    cmds, syncs = [], 0
+    cmds, syncs, delayed = [], 0, 0
+    held = None
     t_running = None
 
-    def send_pos():
+    def send_pos(sample=None):
         nonlocal last_pos_counter
-        y1, y2 = ys(k)
-        link.send_frame(POSITION, y1_m=y1, y2_m=y2)
+        y1, y2 = ys(k if sample is None else sample)
+        sc = (k if sample is None else sample) & 0xF
+        link.send_frame(POSITION, sample_count=sc, y1_m=y1, y2_m=y2)
         last_pos_counter = link._tx_counter["position"]
 
     try:
@@ -84,7 +91,15 @@ def scripted_drive(bus: str, mode: str, out: str, heartbeat_stop_s: float = -1.0
                         send_pos()
             elif state == DriveState.RUNNING and d.frame is SYNC and mode == "realtime":
                 syncs += 1
-                send_pos()
+                s_count = d["sync_count"]
+                if held is not None:
+                    send_pos(held)
+                    held = None
+                if late_every and s_count % late_every == 3:
+                    held = s_count
+                    delayed += 1
+                else:
+                    send_pos(s_count)
                 k += 1
             elif state == DriveState.RUNNING and d.frame is VOLTAGE_CMD:
                 cmds.append([d["answers_counter"], d["voltage_v"], int(d["flags"])])
@@ -93,7 +108,7 @@ def scripted_drive(bus: str, mode: str, out: str, heartbeat_stop_s: float = -1.0
                     send_pos()
     finally:
         with open(out, "w") as f:
-            json.dump({"cmds": cmds, "syncs": syncs, "k": k, "link": link.stats.as_dict()}, f)
+            json.dump({"cmds": cmds, "syncs": syncs, "k": k, "delayed": delayed, "link": link.stats.as_dict()}, f)
         link.close()
 
 
@@ -150,22 +165,27 @@ def test_lockstep_commands_equal_a_kernel_stepped_directly_bit_for_bit(tmp_path)
 
 
 # --------------------------------------------------------------------------- real time
-def test_realtime_session_counts_ticks_drops_nothing_and_logs_timing(tmp_path):
-    from firmware_py.mcaplog import read_mcap
-    from firmware_py.node import timing_summary
+def realtime_session_200hz(tmp_path, baseline_s: str = "0.5", **drive_kw):
+    """A 2 s real-time session at 200 Hz against the scripted drive. 200 Hz and a 200 ms
+    position timeout: the tests must survive a loaded shared VM (the 1 kHz / 5 kHz figures
+    are the benchmark's business). Returns (controller summary, drive record, log, gains)."""
     bus = allocate_session_bus()
-    drive, out = start_drive(bus, "realtime", tmp_path)
+    drive, out = start_drive(bus, "realtime", tmp_path, **drive_kw)
     log, summ = str(tmp_path / "c.mcap"), str(tmp_path / "s.json")
     gains = gain_file_at(200.0, tmp_path)
     try:
-        # 200 Hz and a 200 ms position timeout: the test must survive a loaded shared VM (the
-        # 1 kHz / 5 kHz figures are the benchmark's business)
         r = run_node(["--bus", bus, "--gains", gains, "--duration", "2", "--log", log, "--summary", summ,
-                      "--baseline-s", "0.5", "--position-timeout-ms", "200"])
+                      "--baseline-s", baseline_s, "--position-timeout-ms", "200"])
     finally:
         drive.wait(20)
     assert r.returncode == 0, r.stderr
-    s = json.load(open(summ))
+    return json.load(open(summ)), json.load(open(out)), log, gains
+
+
+def test_realtime_session_counts_ticks_drops_nothing_and_logs_timing(tmp_path):
+    from firmware_py.mcaplog import read_mcap
+    from firmware_py.node import timing_summary
+    s, d, log, _ = realtime_session_200hz(tmp_path)
     for key in ("ticks", "overruns", "stale_measurements", "lateness_us", "exec_us", "io_us", "rt_granted",
                 "link", "exit_reason", "state_history", "spin_baseline_us", "lateness_ratio_to_spin"):
         assert key in s, key
@@ -189,12 +209,48 @@ def test_realtime_session_counts_ticks_drops_nothing_and_logs_timing(tmp_path):
     assert any(e.get("kind") == "state" and e.get("to") == "RUNNING" for e in m.events)
     assert "gains_sha256" in m.metadata["session"] and "rt" in m.metadata["session"]
     # the drive saw one SYNC per tick and a command for nearly every one
-    d = json.load(open(out))
     assert d["syncs"] >= s["steps"]
     assert len(d["cmds"]) >= 0.95 * s["steps"]
     # lateness judged against the same run's bare spin loop, with a generous factor (this is a
     # test on a shared 2-core VM; the benchmark judges the 1.5x / 2x targets)
     assert s["lateness_us"]["p50"] <= 10 * max(s["spin_baseline_us"]["p50"], 1.0) + 50, s["lateness_us"]
+
+
+def test_a_position_one_tick_late_is_predicted_then_corrected_exactly(tmp_path):
+    """The drive holds every 10th position back one tick. The controller steps those ticks on
+    the observer's prediction and corrects the state when the position comes; replaying the
+    log's pattern (/timing meas) on a kernel stepped directly gives the same commands."""
+    from firmware_py.gainfile import load_gain_file
+    from firmware_py.kernels import make_kernel
+    from firmware_py.mcaplog import read_mcap
+    s, d, log, gains = realtime_session_200hz(tmp_path, baseline_s="0.2", late_every=10)
+    assert s["late_policy"] == "predict"
+    assert d["delayed"] >= 30
+    # every held-back position made a predicted step; nearly all came in time to be corrected
+    assert s["predicted_steps"] >= d["delayed"] - 2
+    assert s["late_corrected"] >= 0.8 * d["delayed"]
+    m = read_mcap(log)
+    tim, ctl = m["/timing"], m["/controller"]
+    steps = tim[tim["meas_age_ns"] >= 0]
+    assert len(steps) == len(ctl) == s["steps"]
+    h_ns = int(round(1e9 / 200.0))
+    ks = (steps["deadline_ns"] - tim["deadline_ns"][0]) // h_ns
+    assert ((steps["meas"] & 1) > 0).sum() == s["predicted_steps"]
+    assert ((steps["meas"] & 4) > 0).sum() == s["late_corrected"]
+    kern = make_kernel(load_gain_file(gains))
+    kern.reset()
+    y_prev = None
+    for i, (k, flags) in enumerate(zip(ks, steps["meas"])):
+        y_true = np.array([quantized(v) for v in ys(int(k) & 0xFF)])
+        if flags & 4:
+            assert kern.correct_previous(y_prev)
+        if flags & 1:
+            kern.step_predicted()
+        else:
+            assert np.array_equal(ctl["y"][i], y_true), (i, k)
+            kern.step(y_true)
+        assert kern.u[0] == ctl["u"][i], (i, k, flags)
+        y_prev = y_true
 
 
 # --------------------------------------------------------------------------- bad input, signals

@@ -190,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     ctrl_argv = [py, "-m", "firmware_py", "--bus", bus, "--gains", gains, "--rate", f"{rate:g}",
                  "--mode", args.mode, "--duration", f"{args.duration:g}", "--switching", args.switching,
                  "--log", str(out / "controller.mcap"), "--summary", str(out / "controller.json")]
-    ctrl_argv += ["--sync-wait", sync_wait]
+    ctrl_argv += ["--sync-wait", sync_wait, "--late", args.late]
     if args.phase_us is not None:
         ctrl_argv += ["--phase-us", f"{args.phase_us:g}"]
     if spin_us is not None:
@@ -217,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     result: dict = {"bus": bus, "mode": args.mode, "rate_hz": rate, "gains": gains, "duration_s": args.duration,
-                    "cores": cores, "sync_wait": sync_wait, "spin_us": spin_us}
+                    "cores": cores, "sync_wait": sync_wait, "spin_us": spin_us, "late": args.late}
     print(f"dsmc hil: {args.mode} session at {rate:g} Hz on {bus}, gains {Path(gains).name}, {args.duration:g} s"
           + (f", cores {cores}" if args.mode == "realtime" else ""))
     t_start = time.monotonic()
@@ -312,6 +312,10 @@ def register(ap: argparse.ArgumentParser) -> None:
                          f"with 2 CPUs or fewer up to {SHARED_MAX_RATE_HZ:g} Hz, else split (README, HIL)")
     ap.add_argument("--sync-wait", choices=["spin", "block"], default=None,
                     help="controller's sync window (default: spin with split cores, block with shared)")
+    ap.add_argument("--late", choices=["predict", "hold"], default="predict",
+                    help="controller, no position for this SYNC in the sync window: step on the observer's "
+                         "prediction and correct exactly when it comes a tick late (predict, default), or "
+                         "reuse the newest old one (hold)")
     ap.add_argument("--spin-us", type=float, default=None,
                     help="controller: spin this long before each deadline instead of sleeping, us")
     ap.add_argument("--position-timeout-ms", type=float, default=None,

@@ -1,0 +1,146 @@
+"""python-can's udp_multicast wire format, read and written on the bus's own socket.
+
+Why: on this VM a frame through python-can's object layer costs 15-25 us of CPU to receive
+(select, recvmsg, msgpack into a dict, a `can.Message` built and checked, the bus filters)
+and ~10 us of Python to send (a `can.Message`, then `pack_message`) on top of the syscalls;
+the drive pays that three times a cycle and the controller twice a tick. This module keeps
+python-can for everything else (opening the bus, joining the group, the socket options,
+other interfaces) and replaces only the per-frame path of a classic-CAN udp_multicast bus:
+
+* send: the datagram python-can would send for `can.Message(arbitration_id=id, data=data,
+  is_extended_id=False)` -- a msgpack map of 11 entries in `pack_message`'s order, with
+  timestamp 0.0 -- built from a per-(id, length) prefix and suffix around the data bytes.
+  Byte-equal to `pack_message` (tests/test_link.py checks every frame of the protocol),
+  so a python-can node on the same group decodes it as its own would.
+* receive: recvmsg with python-can's SO_TIMESTAMPNS ancillary data, msgpack unpacking (the
+  same C library python-can uses) and the fields the Link needs, as a `RawFrame`. A
+  datagram that is not such a map raises `ValueError`, which the Link counts as a bus error
+  (python-can raised CanOperationError there): a malformed datagram never ends a session.
+
+`UdpFastPath.for_bus(bus)` returns None when the bus is not python-can's udp_multicast,
+has receive filters set, or its internals differ from what this module expects (another
+python-can version): the Link then stays on python-can's path, which is only slower.
+"""
+from __future__ import annotations
+
+import select
+import socket
+import struct
+from dataclasses import dataclass
+
+import msgpack
+
+_SOL_SOCKET = socket.SOL_SOCKET
+_SO_TIMESTAMPNS = 35
+
+
+@dataclass
+class RawFrame:
+    """What the Link needs of a received datagram (`can.Message`'s field names)."""
+
+    arbitration_id: int
+    data: bytes
+    timestamp: float
+    is_extended_id: bool = False
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+    is_fd: bool = False
+
+
+def _pack_parts(arbitration_id: int, dlc: int) -> tuple[bytes, bytes]:
+    """The datagram of pack_message(Message(arbitration_id, data of length dlc)) split
+    around the data bytes: (prefix, suffix)."""
+    marker = bytes(range(0xA0, 0xA0 + dlc)) if dlc else b""
+    whole = msgpack.packb({
+        "timestamp": 0.0, "arbitration_id": arbitration_id, "is_extended_id": False,
+        "is_remote_frame": False, "is_error_frame": False, "channel": None, "dlc": dlc,
+        "data": marker, "is_fd": False, "bitrate_switch": False, "error_state_indicator": False,
+    }, use_bin_type=True)
+    key = msgpack.packb("data") + msgpack.packb(marker, use_bin_type=True)
+    i = whole.index(key) + len(key) - dlc
+    return whole[:i], whole[i + dlc:]
+
+
+class UdpFastPath:
+    """Send and receive python-can udp_multicast datagrams on `sock` (see the module doc)."""
+
+    def __init__(self, sock: socket.socket, destination, *, max_buffer: int, ancillary_size: int,
+                 timestamp_struct: str | None) -> None:
+        self.sock = sock
+        self.destination = destination
+        self.max_buffer = int(max_buffer)
+        self.ancillary_size = int(ancillary_size)
+        self._ts = struct.Struct(timestamp_struct) if timestamp_struct and ancillary_size else None
+        self._parts: dict[tuple[int, int], tuple[bytes, bytes]] = {}
+        self._rlist = [sock]
+
+    @classmethod
+    def for_bus(cls, bus) -> "UdpFastPath | None":
+        """The fast path for a python-can udp_multicast bus, or None (see the module doc)."""
+        mc = getattr(bus, "_multicast", None)
+        if mc is None or type(bus).__name__ != "UdpMulticastBus" or getattr(bus, "filters", None):
+            return None
+        try:
+            sock, dest = mc._socket, mc._send_destination
+            max_buffer = mc.max_buffer
+            nano = bool(mc.timestamp_nanosecond)
+            anc = mc.received_ancillary_buffer_size if nano else 0
+            fmt = mc.received_timestamp_struct if nano else None
+        except AttributeError:
+            return None
+        if not isinstance(sock, socket.socket) or sock.type != socket.SOCK_DGRAM or not nano:
+            return None  # without SO_TIMESTAMPNS python-can asks an ioctl per frame: leave it to python-can
+        if getattr(getattr(bus, "protocol", None), "name", "") == "CAN_FD":
+            return None
+        return cls(sock, dest, max_buffer=max_buffer, ancillary_size=anc, timestamp_struct=fmt)
+
+    # ---- send
+    def datagram(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> bytes:
+        """The bytes python-can would send for this classic frame."""
+        n = len(data)
+        parts = self._parts.get((arbitration_id, n))
+        if parts is None:
+            if not 0 <= arbitration_id < 0x800 or n > 8:
+                raise ValueError(f"not a classic 11-bit frame: id 0x{arbitration_id:x}, {n} bytes")
+            parts = self._parts[(arbitration_id, n)] = _pack_parts(arbitration_id, n)
+        return parts[0] + bytes(data) + parts[1]
+
+    def send(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> None:
+        """:raises OSError: if the socket refuses (the Link counts a tx error)."""
+        dg = self.datagram(arbitration_id, data)
+        if self.sock.sendto(dg, self.destination) < len(dg):
+            raise OSError("short send")
+
+    # ---- receive
+    def recv(self, timeout: float) -> RawFrame | None:
+        """The next datagram within `timeout` seconds (0: only one already queued), or None.
+
+        :raises ValueError: for a datagram that is not a python-can frame map.
+        :raises OSError: if the socket fails.
+        """
+        if timeout > 0.0:
+            # select, not poll/epoll: their timeouts are whole milliseconds, and the
+            # controller's sync window waits a few hundred microseconds
+            if not select.select(self._rlist, (), (), timeout)[0]:
+                return None
+        try:
+            raw, anc, _flags, _addr = self.sock.recvmsg(self.max_buffer, self.ancillary_size, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return None
+        ts = 0.0
+        if anc and self._ts is not None:
+            level, kind, cdata = anc[0]
+            if level == _SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= self._ts.size:
+                sec, nsec = self._ts.unpack_from(cdata)
+                ts = sec + nsec * 1e-9
+        try:
+            d = msgpack.unpackb(raw, raw=False)
+            aid, data = d["arbitration_id"], d["data"]
+        except Exception as e:  # anything a foreign datagram can make msgpack or the map do
+            raise ValueError(f"undecodable udp_multicast datagram ({len(raw)} bytes): {type(e).__name__}: {e}") from e
+        # what can.Message(check=True) would refuse, as python-can does
+        if type(aid) is not int or not 0 <= aid < 1 << 29 or type(data) not in (bytes, bytearray) or len(data) > 64:
+            raise ValueError(f"udp_multicast datagram is not a CAN frame: arbitration_id {aid!r:.20}, "
+                             f"data {type(data).__name__}")
+        return RawFrame(aid, bytes(data), ts, d.get("is_extended_id") is True, d.get("is_remote_frame") is True,
+                        d.get("is_error_frame") is True, d.get("is_fd") is True)
