@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     ap.add_argument("--duration", type=float, default=None, help="seconds of RUNNING (default: the scenario's, else until a signal)")
     ap.add_argument("--switching", choices=["sign", "projected"], default="sign")
-    ap.add_argument("--phase-us", type=float, default=None, help="sync window: the longest wait for this SYNC's position, us (default 0.4 h, at most 0.8 h)")
+    ap.add_argument("--phase-us", type=float, default=None, help="sync window: the longest wait for this SYNC's position, us (default 0.4 h, but 0 when less than 150 us of the period would be left, with --late predict; at most 0.8 h)")
     ap.add_argument("--sync-wait", choices=["spin", "block"], default="spin",
                     help="the sync window: poll for the position (spin, default) or sleep in select until "
                          "it comes (block: lets a drive on the same core run)")

@@ -78,6 +78,10 @@ NODE_ID = 2
 HEARTBEAT_HZ = 10
 DEFAULT_PHASE_FRACTION = 0.4
 MAX_PHASE_FRACTION = 0.8
+RING_SECONDS = 40.0
+"""log rings hold this much of the loop's records (rounded up to a power of two)"""
+WINDOW_MIN_SLACK_US = 150.0
+"""default window only if at least this much of the period is left after it (a tick's work)"""
 LATE_POLICIES = ("predict", "hold")
 """no y_k in the sync window: step on the observer's prediction and correct the state exactly
 when y_k comes one tick late (kernels.correct_previous), or hold: step on the newest y"""
@@ -100,7 +104,7 @@ class NodeConfig:
     mode: str = "realtime"  # realtime | lockstep
     duration_s: float | None = None  # None: the scenario's, else until a signal
     switching: str = "sign"
-    phase_us: float | None = None  # None: DEFAULT_PHASE_FRACTION * h
+    phase_us: float | None = None  # None: DEFAULT_PHASE_FRACTION * h (0 if h - that < 150 us, with predict)
     sync_wait: str = "spin"  # the sync window: "spin" (poll) or "block" (sleep in select)
     spin_us: float | None = None  # None: max(200 us, h/4), at most h
     late_policy: str = "predict"  # no y_k in the window: "predict" (and correct when it comes) or "hold"
@@ -151,6 +155,11 @@ class Node:
         h_us = self.h_ns / 1e3
         if cfg.phase_us is None:
             phase_us = DEFAULT_PHASE_FRACTION * h_us
+            if cfg.late_policy == "predict" and h_us - phase_us < WINDOW_MIN_SLACK_US:
+                # the window and a tick do not both fit (5 kHz: 80 + ~75-150 us of 200): no
+                # window; every step goes on the prediction and is corrected a tick later.
+                # Measured at 5 kHz: overruns 5.4 % -> 2.8 %, ISE 0.999x offline either way
+                phase_us = 0.0
         else:
             phase_us = cfg.phase_us
             if not 0 <= phase_us <= MAX_PHASE_FRACTION * h_us:
@@ -296,7 +305,10 @@ class Node:
         }
 
     def _setup_logs(self) -> None:
-        cap = _pow2_at_least(max(16384, int(self.rate_hz * 6)))
+        # RING_SECONDS of records: at 5 kHz on a 2-core host the logger, which shares its core
+        # with the drive, writes slower than the loop produces (measured: 7590 of 40393 /timing
+        # records dropped with 6 s of ring); the ring holds the backlog until it catches up
+        cap = _pow2_at_least(max(16384, int(self.rate_hz * RING_SECONDS)))
         self.timing_ring = Ring.create("/timing", TIMING_FIELDS, cap)
         self.ctrl_ring = Ring.create("/controller", CONTROLLER_FIELDS, cap)
         self.events = EventRing.create("/events", capacity=4096)

@@ -438,8 +438,10 @@ class DriveNode:
         # one python-can recv less per cycle
         self.echo_filter = install_echo_filter(self.link)
         if cfg.log_path:
-            self._truth = Ring.create("/plant/truth", PLANT_FIELDS, 1 << 16)
-            self._linkr = Ring.create("/drive/link", LINK_FIELDS, 1 << 16, time_field="t_ns")
+            # 40 s of cycles at the rate (at least 2^16): the logger's backlog at 5 kHz
+            cap = 1 << max(16, math.ceil(math.log2(cfg.rate_hz * 40.0)))
+            self._truth = Ring.create("/plant/truth", PLANT_FIELDS, cap)
+            self._linkr = Ring.create("/drive/link", LINK_FIELDS, cap, time_field="t_ns")
             self._events = EventRing.create("/events", capacity=4096)
             self._rings = [self._truth, self._linkr, self._events]
             self._link_row = self._linkr.record()

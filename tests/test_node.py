@@ -278,6 +278,21 @@ def test_a_bad_option_exits_2_with_one_line(tmp_path):
     assert r.returncode == 2 and "--phase-us" in r.stderr
 
 
+def test_the_default_sync_window_is_dropped_where_it_and_a_tick_do_not_fit(tmp_path):
+    """0.4 h by default; at 5 kHz (80 us of 200, leaving less than 150 us for the tick) no
+    window with --late predict (positions are corrected a tick later); an explicit
+    --phase-us and --late hold keep the window."""
+    from firmware_py.node import Node, NodeConfig
+    bus = allocate_session_bus()
+    g5k = gain_file_at(5000.0, tmp_path)
+    assert Node(NodeConfig(bus=bus, gains=GAINS)).phase_ns == 400_000
+    assert Node(NodeConfig(bus=bus, gains=g5k)).phase_ns == 0
+    assert Node(NodeConfig(bus=bus, gains=g5k, late_policy="hold")).phase_ns == 80_000
+    assert Node(NodeConfig(bus=bus, gains=g5k, phase_us=50.0)).phase_ns == 50_000
+    r = run_node(["--bus", bus, "--gains", GAINS, "--late", "sometimes"])
+    assert r.returncode == 2 and "--late" in r.stderr
+
+
 def test_sigterm_stops_the_drive_exits_0_and_finishes_the_log(tmp_path):
     from firmware_py.mcaplog import read_mcap
     bus = allocate_session_bus()

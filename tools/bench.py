@@ -205,12 +205,14 @@ def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> 
         rep = json.loads((d / "report.json").read_text()) if (d / "report.json").exists() else {}
         t = rep.get("timing", {})
         res[f"{rate:g}hz"] = {"returncode": r.returncode, "substeps": sub, "ticks": t.get("ticks"), "overruns": t.get("overruns"),
-                           "overrun_pct": (100.0 * t["overruns"] / t["ticks"]) if t.get("ticks") else None,
+                           "overrun_pct": t.get("overrun_pct"),  # deadlines skipped / all deadlines
                            "lateness_us": t.get("lateness_us"), "exec_us": t.get("exec_us"),
                            "rtt_us": rep.get("link", {}).get("rtt_us"),
                            "spin_baseline_lateness_us": t.get("spin_baseline_lateness_us"),
                            "lateness_ratio_to_spin": t.get("lateness_ratio_to_spin"),
                            "stale_pct": _stale_pct(rep),
+                           "late_measurements": t.get("late_measurements"),
+                           "cpu_per_cycle_us": t.get("cpu_per_cycle_us"),
                            "cores": rep.get("session_run", {}).get("cores"),
                            "offline_ratio": rep.get("offline_ratio"),
                            "host": (rep.get("nodes", {}).get("controller", {}) or {}).get("host"),

@@ -60,6 +60,8 @@ def timing_section(log, rate_hz: float | None) -> dict:
         if rate_hz:
             expected = int(round(span_s * rate_hz)) + 1
             sec["missed_deadlines"] = max(0, expected - int(len(t)))
+            # the target's measure: deadlines skipped over all deadlines of the span
+            sec["overrun_pct"] = round(100.0 * sec["missed_deadlines"] / expected, 4) if expected else 0.0
     return sec
 
 
@@ -227,6 +229,16 @@ def build_report(paths: list[str], out: Path, *, summaries: dict | None = None, 
     if cs.get("fresh_measurements") is not None:
         f, st = cs["fresh_measurements"], cs.get("stale_measurements", 0)
         rep["timing"]["stale_measurements_pct"] = 100.0 * st / (f + st) if (f + st) else None
+        if cs.get("late_policy"):
+            # what the controller did without y_k in the window (docs/hil.md, --late)
+            rep["timing"]["late_measurements"] = {
+                "policy": cs["late_policy"], "predicted_steps": cs.get("predicted_steps", 0),
+                "corrected_next_tick": cs.get("late_corrected", 0)}
+    cpu = {k: (summaries.get(k) or {}).get("process_while_running", {}).get("cpu_per_cycle_us")
+           for k in ("controller", "drive")}
+    if any(v is not None for v in cpu.values()):
+        # CPU time per tick / drive cycle while running (getrusage): what each node costs the host
+        rep["timing"]["cpu_per_cycle_us"] = cpu
     if (summaries.get("drive") or {}).get("rt_granted"):
         rep["rt_granted_drive"] = summaries["drive"]["rt_granted"]
     stats = {}
