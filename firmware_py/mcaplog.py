@@ -604,7 +604,7 @@ def bench(n_writes: int = 200_000, n_log: int = 100_000, out_dir: str | None = N
         for k in range(half):
             while timing.pending > timing.capacity - 2 or ctrl.pending > ctrl.capacity - 2:
                 time.sleep(0.001)
-            rt.words[:] = (k * 1000, k * 1000, 5_000 + k % 97, 40_000 + k % 13, 9_000, 0, 120_000)
+            rt.words[:] = (k * 1000, k * 1000, 5_000 + k % 97, 40_000 + k % 13, 9_000, 0, 120_000, 0)
             rc.row[0] = k * 1e-3
             rc.row[1:] = rng.standard_normal(ctrl.width - 1)
             timing.write(rt.row)

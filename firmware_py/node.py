@@ -7,9 +7,12 @@ Real-time tick k (docs/hil.md "Real time"), deadlines d_k = t0 + k h of `time.mo
     poll (non-blocking drain; --sync-wait block: sleep in select between polls) until this
     SYNC's position has arrived or d_k + phase passes
                                              (the sync window; phase default 0.4 h)
-    take the newest POSITION                 fresh if it arrived after this
-                                             SYNC went out, else stale (counted; the kernel
-                                             then steps on the newest y it has); drive
+    this SYNC's POSITION (sample_count =     fresh; else stale (counted) and, with --late
+    sync_count mod 16)                       predict, the step goes on the observer's own
+                                             prediction of y; a late y of the previous
+                                             (predicted) step, if it came, first corrects
+                                             the state exactly (kernels.correct_previous);
+                                             --late hold steps on the newest old y. Drive
                                              heartbeats update the supervisor
     supervisor watchdogs                     -> SAFE / STOPPED (the 50 ms position watchdog
                                              counts any new position, fresh or one tick late:
@@ -25,7 +28,8 @@ Timing record per tick (/timing): t_ns wake-up time, deadline_ns d_k, lateness_n
 the tick's work (SYNC send + everything from the drain to the end of the tick; the deliberate
 phase wait is excluded), io_ns = time inside bus calls (SYNC, drain, command, heartbeat),
 overrun (deadlines skipped after this tick), meas_age_ns = step time minus the arrival time
-of the position used (kernel receive time stamp; -1 before the first position).
+of the newest position (kernel receive time stamp; -1 on ticks without a step), meas = 1
+predicted step, 2 held (old y), + 4 if a late y was folded in first.
 Controller record (/controller): t_s = (k - k_first) h, the deadline of this tick counted
 from the first step (the sample instant t_k of the contract, t = 0 as the drive's; skipped
 deadlines leave gaps, they do not shift time), y used, xhat the estimate for t_k used by this step, u the
@@ -209,6 +213,7 @@ class Node:
         self._pos_sample = -1          # Position.sample_count of the newest position
         self._y_late = np.zeros(2)     # y of the last (predicted) step, come late
         self._late_new = False
+        self._late_counter = 0         # its alive counter (a command after the correction answers it)
         self._pred_sample = -1         # sample_count awaited for a correction; -1 none
         self._pos_alive = False        # a late position came (the drive is alive)
         self._pos_counter = 0
@@ -260,6 +265,7 @@ class Node:
                 # start of the next tick, not taken as the newest measurement
                 self._y_late[0] = v["y1_m"]
                 self._y_late[1] = v["y2_m"]
+                self._late_counter = d.counter
                 self._late_new = True
                 self._pred_sample = -1
                 self._pos_alive = True
@@ -591,6 +597,7 @@ class Node:
             age = -1
             meas = 0
             if st == RUNNING and self._have_pos:
+                answers = self._pos_counter
                 if self._late_new:
                     # y of the last step, which went on a prediction, came one tick late:
                     # the state becomes what that y would have made it (exact)
@@ -598,10 +605,12 @@ class Node:
                     if kernel.correct_previous(self._y_late):
                         self.late_corrected += 1
                         meas = 4
+                        answers = self._late_counter
                 pred = False
                 if fresh:
                     self.fresh += 1
                     self._last_stale = False
+                    answers = self._pos_counter
                 else:
                     self.stale += 1
                     self._last_stale = True
@@ -617,7 +626,9 @@ class Node:
                 t_k = (k - k_first) * hf
                 uk = control_step(t_k, pred)
                 t_c = clockf()
-                send(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=enable, voltage_v=uk)
+                # answers the newest position this command reflects: this SYNC's, else the
+                # late one just folded in (the drive's round trip is then honest), else the last
+                send(VOLTAGE_CMD, answers_counter=answers, flags=enable, voltage_v=uk)
                 t_d = clockf()
                 io += t_d - t_c
                 age = t_c - self._pos_arrival_ns

@@ -313,3 +313,10 @@ def test_logger_runs_as_a_module_from_the_command_line(rings, tmp_path):
     assert log["/timing"]["t_ns"].tolist() == list(range(100))
     assert log.metadata["session"] == {"bus": "auto"}
     assert segment_exists(timing.name)  # a consumer of a live producer never unlinks
+
+
+def test_the_logger_benchmark_runs_and_reports_its_figures(tmp_path):
+    """`dsmc bench --only log` runs this: it must keep up with the record layouts."""
+    from firmware_py.mcaplog import bench
+    res = bench(n_writes=2000, n_log=2000, out_dir=str(tmp_path), verbose=False)
+    assert res["dropped"] == 0 and res["logger_cpu_us_per_msg"] > 0 and res["bytes_per_msg"] > 0

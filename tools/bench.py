@@ -182,12 +182,19 @@ def _stale_pct(rep: dict) -> float | None:
     return 100.0 * s / (f + s) if f is not None and s is not None and (f + s) else None
 
 
-def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> dict:
+def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000), cooldown_s: float = 20.0) -> dict:
     """Real-time sessions of the paper's AEM-DSMC at each rate, in the layout `dsmc hil`
     picks (--cores auto), with 10 RK4 substeps per period at every rate (the drive's
-    compiled RK4 costs ~3 us a period)."""
+    compiled RK4 costs ~3 us a period).
+
+    `cooldown_s` of idle before each session: this host lets the VM use both CPUs fully for
+    only a second or two, then steals 7-20 % (two spinners, /proc/stat per second: 0.5, 0.5,
+    3, 12, 12, 7, 19 ...); back-to-back sessions would each start with less of that credit
+    than the one before, and the rates would not be comparable."""
     res = {}
-    for rate in rates:
+    for i, rate in enumerate(rates):
+        if i and cooldown_s > 0:
+            time.sleep(cooldown_s)
         d = out / f"hil_{rate:g}hz"
         gains = d / f"aem-dsmc-{rate:g}hz.json"
         d.mkdir(parents=True, exist_ok=True)
@@ -216,7 +223,7 @@ def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000)) -> 
                            "cores": rep.get("session_run", {}).get("cores"),
                            "offline_ratio": rep.get("offline_ratio"),
                            "host": (rep.get("nodes", {}).get("controller", {}) or {}).get("host"),
-                           "records_dropped": rep.get("records_dropped")}
+                           "records_dropped": rep.get("records_dropped"), "cooldown_s": cooldown_s if i else 0.0}
     return res
 
 
@@ -233,7 +240,8 @@ def run(args: argparse.Namespace) -> int:
     fns = {"kernel": bench_kernel, "plant": bench_plant, "study": lambda: bench_study(out),
            "codec": bench_codec, "link": bench_link, "log": lambda: bench_log(out),
            "gains": lambda: bench_gains(out), "rt": bench_rt,
-           "hil": lambda: bench_hil(out, args.hil_duration, tuple(float(r) for r in args.hil_rates.split(",")))}
+           "hil": lambda: bench_hil(out, args.hil_duration, tuple(float(r) for r in args.hil_rates.split(",")),
+                                    args.hil_cooldown)}
     for s in suites:
         print(f"== {s}", flush=True)
         t0 = time.perf_counter()
@@ -254,4 +262,6 @@ def register(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
     ap.add_argument("--hil-rates", default="1000,2000,5000", help="rates of the HIL timing sessions, Hz")
     ap.add_argument("--hil-duration", type=float, default=10.0, help="seconds per HIL timing session (default 10)")
+    ap.add_argument("--hil-cooldown", type=float, default=20.0,
+                    help="idle seconds before each HIL session after the first (default 20: the host's CPU credit)")
     ap.set_defaults(func=run)
