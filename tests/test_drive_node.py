@@ -302,9 +302,10 @@ def test_realtime_sync_latches_the_command_until_the_next_sync(drive):
     n = 150
     sent = []
     for k in range(n):
-        d.ctl.send_frame("sync", sync_count=k & 0xFF)
+        d.ctl.send_frame("sync", sync_count=(k * 7) & 0xFF)
         pos = d.wait(lambda f: f.name == "position", 1.0)
         assert pos is not None
+        assert pos["sample_count"] == (k * 7) & 0xF  # which SYNC this sample belongs to
         v = 0.001 * (k + 1)
         d.ctl.send_frame("voltage_cmd", answers_counter=pos.counter, flags=VoltageFlags.ENABLE, voltage_v=v)
         sent.append(v)
@@ -413,6 +414,13 @@ def test_free_trigger_samples_on_its_own_timer_at_exact_periods(drive):
         pos = d.wait(lambda f: f.name == "position", 1.0)
         assert pos is not None, "the free-running drive stopped sampling"
         positions.append(pos)
+    # it says it samples on its own (so a controller does not read sample_count as a SYNC's)
+    hb = d.wait(lambda f: f.name == "drive_heartbeat", 1.0)
+    assert hb is not None and hb["flags"] & DriveFlags.FREE_TRIGGER
+    counts = [p["sample_count"] for p in positions]
+    # its own k mod 16: +1 a sample (more after a skipped deadline on a loaded host)
+    steps = [(b - a) % 16 for a, b in zip(counts, counts[1:])]
+    assert 0 not in steps and steps.count(1) >= 0.8 * len(steps)
     d.request(DriveStateRequest.STOPPED)
     rc, summary, log = d.finish()
     assert rc == 0

@@ -63,6 +63,12 @@ def test_realtime_session_writes_every_report_field_and_drops_no_record(tmp_path
     for k in ("ISE", "IAE", "ITAE", "ITSE", "energy", "chattering"):
         assert np.isfinite(rep["control"][k])
     assert "spin_baseline_lateness_us" in t
+    assert 0 <= t["overrun_pct"] < 50
+    # positions without this SYNC's count in the window are predicted, late ones folded in
+    lm = t["late_measurements"]
+    assert lm["policy"] == "predict"
+    assert 0 <= lm["corrected_next_tick"] <= lm["predicted_steps"]
+    assert t["cpu_per_cycle_us"]["controller"] > 0 and t["cpu_per_cycle_us"]["drive"] > 0
     for name in ("lateness_hist.png", "exec_time.png", "signals.png"):
         assert (tmp_path / name).stat().st_size > 1000
     assert "Timing" in (tmp_path / "report.md").read_text()
