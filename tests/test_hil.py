@@ -69,6 +69,11 @@ def test_realtime_session_writes_every_report_field_and_drops_no_record(tmp_path
     assert lm["policy"] == "predict"
     assert 0 <= lm["corrected_next_tick"] <= lm["predicted_steps"]
     assert t["cpu_per_cycle_us"]["controller"] > 0 and t["cpu_per_cycle_us"]["drive"] > 0
+    # the supervising process kept off the loop's core while the session ran, and got its
+    # cores back after it
+    ncpu = len(os.sched_getaffinity(0))
+    if ncpu > 1:
+        assert max(os.sched_getaffinity(0)) not in rep["session_run"]["supervisor_cpus"]
     for name in ("lateness_hist.png", "exec_time.png", "signals.png"):
         assert (tmp_path / name).stat().st_size > 1000
     assert "Timing" in (tmp_path / "report.md").read_text()

@@ -102,6 +102,25 @@ class Session:
         return {n: self.stop(n) for n in list(self.procs)}
 
 
+def keep_off_the_loop_core(ncpu: int) -> list[int]:
+    """Move this supervising process off the controller's core (the last one, where the
+    node pins itself): `Popen.wait(timeout)` polls every 50 ms, and on the loop's core each
+    wake-up preempted the spinning controller (77 switches in 4 s at 5 kHz, `perf record -e
+    sched:sched_switch -C 1`). Returns the cores it now runs on (all of them on one CPU)."""
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return list(range(ncpu))
+    others = [c for c in allowed if c != allowed[-1]]
+    if others:
+        try:
+            os.sched_setaffinity(0, others)
+            return others
+        except OSError:
+            pass
+    return allowed
+
+
 def wait_for_heartbeats(bus: str, session: Session, timeout_s: float) -> dict[str, float]:
     """Listen on the bus (transmitting nothing) until both nodes' heartbeats are heard."""
     from firmware_py.link import open_link
@@ -222,10 +241,12 @@ def run(args: argparse.Namespace) -> int:
           + (f", cores {cores}" if args.mode == "realtime" else ""))
     t_start = time.monotonic()
     exit_code = 0
+    affinity_before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     try:
         session.start("drive", drive_argv)
         session.start("controller", ctrl_argv)
         result["heartbeat_s"] = wait_for_heartbeats(bus, session, HEARTBEAT_TIMEOUT_S)
+        result["supervisor_cpus"] = keep_off_the_loop_core(ncpu)
         limit = args.duration * 20 + 60 if args.mode == "lockstep" else args.duration + 30
         try:
             session.procs["controller"].wait(limit)
@@ -246,6 +267,11 @@ def run(args: argparse.Namespace) -> int:
         codes = session.stop_all()
         for s, h in old.items():
             signal.signal(s, h)
+        if affinity_before is not None:
+            try:  # a caller in the same process (tests, a notebook) gets its cores back
+                os.sched_setaffinity(0, affinity_before)
+            except OSError:
+                pass
     result["exit_codes"] = codes
     result["wall_s"] = time.monotonic() - t_start
     for name, code in codes.items():
