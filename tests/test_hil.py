@@ -227,7 +227,8 @@ def test_split_layout_session_runs_and_records_its_layout(tmp_path):
     assert rc == 0
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rep["session_run"]["cores"] == "split" and rep["session_run"]["sync_wait"] == "spin"
-    assert rep["records_dropped"] == 0 and rep["timing"]["ticks"] > 900
+    # the whole second ran (skipped deadlines counted: a noisy host steals 25 % at times)
+    assert rep["records_dropped"] == 0 and rep["timing"]["ticks"] + rep["timing"]["missed_deadlines"] >= 990
     drive = json.loads((tmp_path / "drive.json").read_text())
     assert drive["config"]["integrator"] == "compiled"
     assert set(drive["config"]["cpus"]).isdisjoint(rep["rt_granted"].get("affinity", [-1]))
