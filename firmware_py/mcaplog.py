@@ -33,6 +33,7 @@ takes a single type.
 from __future__ import annotations
 
 import argparse
+import atexit
 import io
 import json
 import os
@@ -320,6 +321,11 @@ class LoggerProcess:
         self._proc = ctx.Process(target=_logger_entry, name="mcaplog", daemon=False,
                                  args=(self.path, [r.name for r in self.rings], self.metadata, self.kw))
         self._proc.start()
+        # A producer that ends without stop() (an exception past its cleanup, a test) must
+        # not hang at exit: multiprocessing joins non-daemon children there, and the logger
+        # waits for the rings to close or the producer to die. Registered after
+        # multiprocessing's own exit hook, so it runs first (atexit is LIFO).
+        atexit.register(self._stop_at_exit)
         deadline = time.monotonic() + timeout_s
         while not all(r.consumer_pid == self._proc.pid for r in self.rings):
             if not self._proc.is_alive():
@@ -340,15 +346,28 @@ class LoggerProcess:
     def stop(self, timeout_s: float = 30.0) -> int | None:
         """Mark the rings closed, wait for the logger to drain and finish the file;
         SIGTERM it (it still finishes the file) after ``timeout_s``.  Returns its exit code."""
+        atexit.unregister(self._stop_at_exit)
+        unmarked = 0
         for r in self.rings:
-            r.mark_closed()
+            try:
+                r.mark_closed()
+            except (TypeError, ValueError):  # its owner unmapped it already
+                unmarked += 1
         if self._proc is None:
             return None
-        self._proc.join(timeout_s)
+        # a ring it cannot be told about keeps the logger waiting: SIGTERM it soon instead
+        self._proc.join(min(timeout_s, 1.0) if unmarked else timeout_s)
         if self._proc.is_alive():
             self._proc.terminate()
             self._proc.join(10.0)
         return self._proc.exitcode
+
+    def _stop_at_exit(self) -> None:
+        try:
+            self.stop(timeout_s=10.0)
+        except Exception:  # at exit: never raise, the file is what matters
+            if self._proc is not None and self._proc.is_alive():
+                self._proc.terminate()
 
     def __enter__(self) -> "LoggerProcess":
         return self.start()

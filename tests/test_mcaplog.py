@@ -320,3 +320,27 @@ def test_the_logger_benchmark_runs_and_reports_its_figures(tmp_path):
     from firmware_py.mcaplog import bench
     res = bench(n_writes=2000, n_log=2000, out_dir=str(tmp_path), verbose=False)
     assert res["dropped"] == 0 and res["logger_cpu_us_per_msg"] > 0 and res["bytes_per_msg"] > 0
+
+
+def test_a_producer_that_never_stops_its_logger_still_exits_and_the_file_is_complete(tmp_path):
+    """An exception past the cleanup (or a forgotten stop) must not hang the producer at
+    exit: multiprocessing joins its non-daemon children there, and the logger would wait for
+    the rings to close. The logger is stopped at exit and finishes the file."""
+    import subprocess
+    import sys
+    path = tmp_path / "orphan.mcap"
+    script = (
+        "from firmware_py.logring import Ring, TIMING_FIELDS\n"
+        "from firmware_py.mcaplog import LoggerProcess\n"
+        "r = Ring.create('/timing', TIMING_FIELDS, 1024)\n"
+        f"log = LoggerProcess({str(path)!r}, [r]).start()\n"
+        "rec = r.record()\n"
+        "for k in range(100):\n"
+        "    rec.words[:] = [k] * len(rec.words)\n"
+        "    r.write(rec.row)\n"
+        "raise SystemExit(0)  # no log.stop(), no r.unlink()\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run([sys.executable, "-c", script], cwd=root, timeout=60, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    m = read_mcap(str(path))
+    assert not m.truncated and len(m["/timing"]) == 100
