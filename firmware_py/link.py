@@ -264,6 +264,10 @@ class Link:
     length and CRC, follows the alive counters, and never raises on a bad frame: it
     counts it in `stats` and keeps the last `keep_bad` of them in `bad_frames`.
 
+    On python-can's udp_multicast bus, frames go through `udp_fastpath.UdpFastPath` (the
+    same datagrams on the bus's own socket, without python-can's per-frame objects; `fast`
+    is None on every other bus, which python-can serves as before).
+
     :raises ValueError: if `node_id` is not a node of `protocol`.
     """
 
