@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--setpoint", default=None, help='set-point profile, e.g. "0.5=0.01; 2..3=0.02" (m, s)')
     ap.add_argument("--rt", choices=["auto", "off"], default="auto", help="real-time measures (default auto)")
     ap.add_argument("--cpu", type=int, default=None, help="core to pin the loop to (default: the last one)")
-    ap.add_argument("--baseline-s", type=float, default=1.0, help="bare spin-loop baseline measured at start, s (0: none)")
+    ap.add_argument("--baseline-s", type=float, default=1.0, help="bare spin-loop baseline, s: half before RUNNING, half after the session, the drive idle (0: none)")
     ap.add_argument("--position-timeout-ms", type=float, default=None,
                     help="no new position for this long while RUNNING -> SAFE (default 50; lockstep 1000)")
     ap.add_argument("--heartbeat-timeout-ms", type=float, default=500.0,

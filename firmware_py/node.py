@@ -45,7 +45,8 @@ DRIVE_HEARTBEAT (and anything malformed, to be counted) reach python-can.
 
 Real-time measures (firmware_py/rt.py) are applied before the logger is spawned; SCHED_FIFO
 is reset on fork and the logger is moved off the loop's core. The same-run spin baseline is
-measured under SCHED_OTHER once the drive is up and idle, just before RUNNING. Exit codes: 0 done (duration or signal), 2 bad
+measured under SCHED_OTHER with the drive up and idle, half just before RUNNING and half after
+the loop (the drive back in IDLE), and pooled. Exit codes: 0 done (duration or signal), 2 bad
 input (raised before `run`), 3 ended in a fault (SAFE, no drive, never RUNNING).
 
 Summaries are computed from the same per-tick rows that go to /timing (`timing_summary`
@@ -118,7 +119,7 @@ class NodeConfig:
     setpoint: str | None = None
     rt: str = "auto"
     cpu: int | None = None
-    baseline_s: float = 1.0  # bare spin-loop baseline measured before the session
+    baseline_s: float = 1.0  # bare spin-loop baseline, s: half before the session, half after
     wait_drive_s: float = 10.0
     arm_timeout_s: float = 2.0
     heartbeat_timeout_ms: float = 500.0
@@ -208,6 +209,7 @@ class Node:
         self.exit_reason = ""
         self.rt_info: dict = {}
         self.baseline_ns = np.zeros(0, np.int64)
+        self.baseline_parts: dict[str, np.ndarray] = {}
         # measurement state, written by the frame sink
         self._y = np.zeros(2)
         self._pos_sample = -1          # Position.sample_count of the newest position
@@ -486,24 +488,32 @@ class Node:
         self._send_request(DriveStateRequest.RUNNING)
         return True
 
-    def _measure_baseline(self) -> None:
+    def _measure_baseline(self, when: str = "before") -> None:
         """The bare spin loop the session's lateness is compared with, measured in the same
-        run on the same core, once the drive is up and idle (its boot, imports and JIT, would
-        otherwise load the machine during the baseline only), just before RUNNING."""
+        run on the same core with the drive up and idle (its boot, imports and JIT would
+        otherwise load the machine during the baseline only): half of `--baseline-s` just
+        before RUNNING (`when` "before") and half after the loop, the drive set back to IDLE
+        ("after"). Why both: this host's steal drifts over tens of seconds (0 % to 30 % within
+        the hour), so a baseline taken only before a 50 s session can describe a different
+        machine than the session ran on; bracketing it pools both ends of the run."""
         cfg = self.cfg
         if not (cfg.baseline_s > 0 and cfg.mode == "realtime"):
             return
+        half = max(100, int(cfg.baseline_s * self.rate_hz / 2))
         # under SCHED_OTHER: a bare spin loop under SCHED_FIFO would be RT-throttled
-        fifo = "sched_fifo" in self.rt_info["granted"]
+        fifo = "sched_fifo" in self.rt_info["granted"] and when == "before"
         if fifo:
             rt.set_fifo(False)
-        self.baseline_ns = clock.measure_spin_baseline(self.rate_hz, max(100, int(cfg.baseline_s * self.rate_hz)))
+        part = clock.measure_spin_baseline(self.rate_hz, half)
         if fifo:
             rt.set_fifo(True)
+        self.baseline_parts[when] = part
+        self.baseline_ns = np.concatenate([self.baseline_parts[k] for k in ("before", "after")
+                                           if k in self.baseline_parts])
         # what queued meanwhile (drive heartbeats) is taken now, with fresh receive times
         self.link.drain(self._on_frame)
-        self.event("baseline", "bare spin loop, same run, drive idle", rate_hz=self.rate_hz,
-                   lateness_us=clock.percentiles_us(self.baseline_ns))
+        self.event("baseline", f"bare spin loop, same run, drive idle ({when} the session)", rate_hz=self.rate_hz,
+                   when=when, lateness_us=clock.percentiles_us(part))
 
     # ------------------------------------------------------------------ real time
     def _loop_realtime(self) -> None:
@@ -785,9 +795,15 @@ class Node:
             pass
 
     def _shutdown(self) -> int:
+        sup = self.sup
+        if (self.cfg.mode == "realtime" and self.link is not None and self.steps and not self._stop_request
+                and not any(h["to"] == "SAFE" for h in sup.history)):
+            # the second half of the same-run baseline: the drive idle again, as before RUNNING
+            self.link.send_frame(VOLTAGE_CMD, answers_counter=self._pos_counter, flags=VoltageFlags(0), voltage_v=0.0)
+            self._send_request(DriveStateRequest.IDLE)
+            self._measure_baseline("after")
         rt.drop_rt()
         gc.enable()
-        sup = self.sup
         if sup.state != S.STOPPED:
             sup.stop(time.monotonic_ns(), self.exit_reason or "loop ended")
         safe_seen = any(h["to"] == "SAFE" for h in sup.history)
@@ -826,6 +842,8 @@ class Node:
         rows = self.timing_rows()
         host = _host_figures(getattr(self, "_cpu_start", None), _cpu_times())
         out = timing_summary(rows, self.baseline_ns)
+        if self.baseline_parts:
+            out["spin_baseline_parts_us"] = {k: clock.percentiles_us(v) for k, v in self.baseline_parts.items()}
         out.update({
             "rate_hz": self.rate_hz, "mode": self.cfg.mode, "bus": self.bus_spec,
             "phase_us": self.phase_ns / 1e3, "spin_us": self.spin_ns / 1e3,

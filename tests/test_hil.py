@@ -234,14 +234,22 @@ def test_split_layout_session_runs_and_records_its_layout(tmp_path):
     assert set(drive["config"]["cpus"]).isdisjoint(rep["rt_granted"].get("affinity", [-1]))
 
 
-def test_the_spin_baseline_is_measured_with_the_drive_up_before_running(tmp_path):
+def test_the_spin_baseline_brackets_the_session_with_the_drive_up_and_idle(tmp_path):
+    """Half the baseline after ARMED and before RUNNING, half after the loop with the drive
+    sent back to IDLE (not stopped): the same machine state at both ends of the run."""
     rc = dsmc(["hil", "--duration", "0.5", "--out", str(tmp_path), "--bus", allocate_session_bus(),
-               "--baseline-s", "0.3", "--position-timeout-ms", "2000", "--no-offline"])
+               "--baseline-s", "0.4", "--position-timeout-ms", "2000", "--no-offline"])
     assert rc == 0
     ev = read_mcap(tmp_path / "controller.mcap").events
-    order = [e.get("to") if e["kind"] == "state" else e["kind"] for e in ev if e["kind"] in ("state", "baseline")]
-    assert order.index("ARMED") < order.index("baseline") < order.index("RUNNING"), order
+    order = [e.get("to") if e["kind"] == "state" else e.get("when", e["kind"])
+             for e in ev if e["kind"] in ("state", "baseline")]
+    assert order.index("ARMED") < order.index("before") < order.index("RUNNING") < order.index("after"), order
+    drive_states = [e.get("to") for e in read_mcap(tmp_path / "drive.mcap").events if e["kind"] == "state"]
+    assert drive_states[-2:] == ["IDLE", "STOPPED"], drive_states
     rep = json.loads((tmp_path / "report.json").read_text())
+    parts = rep["timing"]["spin_baseline_parts_us"]
+    assert parts["before"]["n"] == parts["after"]["n"] == 200
+    assert rep["timing"]["spin_baseline_lateness_us"]["n"] == 400
     if (os.cpu_count() or 1) <= 2:
         assert rep["session_run"]["cores"] == "shared" and rep["session_run"]["sync_wait"] == "block"
         drive = json.loads((tmp_path / "drive.json").read_text())

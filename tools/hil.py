@@ -353,7 +353,7 @@ def register(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--no-xi-y", action="store_true", help="switch the output disturbance (28) off")
     ap.add_argument("--rt", choices=("auto", "off"), default=None, help="controller real-time measures")
     ap.add_argument("--baseline-s", type=float, default=3.0,
-                    help="bare spin loop measured by the controller before the session, s (default 3)")
+                    help="bare spin loop measured by the controller, half before and half after the session, s (default 3)")
     ap.add_argument("--no-offline", action="store_true", help="skip the offline comparison run")
     ap.add_argument("--out", default="out/hil", help="output folder (default out/hil)")
     ap.set_defaults(func=run)

@@ -222,6 +222,8 @@ def build_report(paths: list[str], out: Path, *, summaries: dict | None = None, 
     if cs.get("spin_baseline_us"):
         # the same-run bare spin loop (measured by the controller before its loop)
         rep["timing"]["spin_baseline_lateness_us"] = cs["spin_baseline_us"]
+        if cs.get("spin_baseline_parts_us"):
+            rep["timing"]["spin_baseline_parts_us"] = cs["spin_baseline_parts_us"]
         rep["timing"]["lateness_ratio_to_spin"] = cs.get("lateness_ratio_to_spin")
     if cs.get("host"):
         # host CPU steal and load during the session: a VM's steal shows up as lateness
