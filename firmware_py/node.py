@@ -704,6 +704,7 @@ class Node:
                 break
         gc.enable()
         self.t_end_ns = clockf()
+        self._usage_end = rt.process_usage()  # before the baseline's second half
 
     # ------------------------------------------------------------------ lockstep
     def _loop_lockstep(self) -> None:
@@ -784,6 +785,7 @@ class Node:
                 self._flush_events()
         gc.enable()
         self.t_end_ns = clockf()
+        self._usage_end = rt.process_usage()  # before the baseline's second half
 
     # ------------------------------------------------------------------ shutdown
     def _emergency_stop(self) -> None:
@@ -857,7 +859,8 @@ class Node:
             "drive_last_rtt_us": self._drive_rtt_us,
             "exit_reason": self.exit_reason, "host": host,
             "process_while_running": rt.usage_between(getattr(self, "_usage_start", None),
-                                                      rt.process_usage(), len(rows)),
+                                                      getattr(self, "_usage_end", None) or rt.process_usage(),
+                                                      len(rows)),
             "state_history": self.sup.history,
             "log": {"path": self.cfg.log, "rings": log_stats or {},
                     "dropped": sum(v.get("dropped", 0) for v in (log_stats or {}).values()),
