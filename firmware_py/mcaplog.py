@@ -181,6 +181,65 @@ def _flush_writer(writer) -> None:
         writer._Writer__stream.flush()
 
 
+_MSG_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish time
+
+
+def add_messages(writer, channel_id: int, times: Sequence[int], datas: Sequence[bytes], seq0: int = 0) -> None:
+    """`writer.add_message` for a batch of one channel's messages, with the same bytes.
+
+    Why: the Python mcap writer spends ~8 us of Python per message (a Message object, nine
+    small writes, a length patch), about a third of the logger's CPU; at 5 kHz the two
+    loggers took half a core. This writes each record with one header pack into the current
+    chunk and keeps the writer's bookkeeping (statistics, message index, chunk times, chunk
+    size) per batch. It relies on mcap 1.x's Writer internals; if they are not there it
+    falls back to `add_message` (tests/test_mcaplog.py checks the files are byte-identical).
+    """
+    n = len(times)
+    if not n:
+        return
+    cb = getattr(writer, "_Writer__chunk_builder", None)
+    stats = getattr(writer, "_Writer__statistics", None)
+    finish = getattr(writer, "_Writer__maybe_finalize_chunk", None)
+    limit = getattr(writer, "_Writer__chunk_size", None)
+    buf = getattr(getattr(cb, "record_writer", None), "_buffer", None)
+    if cb is None or stats is None or finish is None or limit is None or buf is None:
+        for j in range(n):
+            writer.add_message(channel_id, log_time=times[j], data=datas[j], publish_time=times[j],
+                               sequence=(seq0 + j) & 0xFFFFFFFF)
+        return
+    from mcap.records import MessageIndex
+    pack = _MSG_HEADER.pack
+    i = 0
+    while i < n:
+        cb = writer._Writer__chunk_builder
+        buf = cb.record_writer._buffer
+        write, tell = buf.write, buf.tell
+        index = cb.message_indices.get(channel_id)
+        if not index:
+            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        records = index.records
+        j = i
+        while j < n:
+            t, d = times[j], datas[j]
+            records.append((t, tell()))
+            write(pack(5, 22 + len(d), channel_id, (seq0 + j) & 0xFFFFFFFF, t, t))
+            write(d)
+            j += 1
+            if tell() > limit:
+                break
+        seg = times[i:j]
+        lo, hi = min(seg), max(seg)
+        cb.message_start_time = lo if cb.num_messages == 0 else min(cb.message_start_time, lo)
+        cb.message_end_time = max(cb.message_end_time, hi)
+        cb.num_messages += j - i
+        stats.message_start_time = lo if stats.message_count == 0 else min(stats.message_start_time, lo)
+        stats.message_end_time = max(stats.message_end_time, hi)
+        stats.channel_message_counts[channel_id] += j - i
+        stats.message_count += j - i
+        finish()
+        i = j
+
+
 def run_logger(path: str, ring_names: Sequence[str], metadata: Mapping | None = None, *,
                period_s: float = 0.1, flush_period_s: float = 0.25,
                compression: str = "zstd", chunk_size: int = 8 << 20,
@@ -250,10 +309,7 @@ def run_logger(path: str, ring_names: Sequence[str], metadata: Mapping | None = 
                         datas.append(json.dumps(ev, separators=(",", ":"), default=str).encode())
                 else:
                     times, datas = encoders[i].encode(rows)
-                ch = chans[i]
-                add = writer.add_message
-                for j, (t, d) in enumerate(zip(times, datas)):
-                    add(ch, log_time=t, data=d, publish_time=t, sequence=(seq0 + j) & 0xFFFFFFFF)
+                add_messages(writer, chans[i], times, datas, seq0)
                 logged[i] += len(rows)
             now = time.monotonic()
             if now - last_flush >= flush_period_s:
@@ -602,8 +658,7 @@ def bench(n_writes: int = 200_000, n_log: int = 100_000, out_dir: str | None = N
     t0 = time.perf_counter()
     for b in range(0, len(rows), 500):  # 500-row drains, a flush every 5 drains
         times, datas = enc.encode(rows[b:b + 500])
-        for t, d in zip(times, datas):
-            w.add_message(cid, log_time=t, data=d, publish_time=t)
+        add_messages(w, cid, times, datas, b)
         if b % 2500 == 0:
             _flush_writer(w)
     w.finish()

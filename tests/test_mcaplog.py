@@ -344,3 +344,40 @@ def test_a_producer_that_never_stops_its_logger_still_exits_and_the_file_is_comp
     assert done.returncode == 0, done.stderr
     m = read_mcap(str(path))
     assert not m.truncated and len(m["/timing"]) == 100
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_batched_messages_write_the_same_bytes_as_add_message(compression):
+    """add_messages (the logger's batch path) against mcap's own add_message: byte-identical
+    files, across chunk boundaries inside a batch, two interleaved channels and a sequence
+    number that wraps."""
+    import io
+    from mcap.writer import CompressionType, Writer
+    from firmware_py.mcaplog import add_messages
+    rng = np.random.default_rng(3)
+    batches = []
+    for k in range(12):
+        n = int(rng.integers(0, 400))
+        t0 = 1_000_000 + k * 10_000_000
+        times = sorted(int(t0 + v) for v in rng.integers(0, 9_000_000, n))
+        datas = [bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8)) for _ in range(n)]
+        batches.append((k % 2, times, datas, 0xFFFFFF00 + k * 37))
+
+    def write(batched):
+        buf = io.BytesIO()
+        w = Writer(buf, compression=CompressionType[compression.upper()], chunk_size=20_000)
+        w.start()
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        chans = [w.register_channel(f"/c{i}", "json", sid) for i in range(2)]
+        for c, times, datas, seq0 in batches:
+            if batched:
+                add_messages(w, chans[c], times, datas, seq0)
+            else:
+                for j, (t, d) in enumerate(zip(times, datas)):
+                    w.add_message(chans[c], log_time=t, data=d, publish_time=t, sequence=(seq0 + j) & 0xFFFFFFFF)
+        w.finish()
+        return buf.getvalue()
+
+    ref, ours = write(False), write(True)
+    assert ours == ref
+    assert len(ref) > 100_000  # several chunks, some closed in the middle of a batch
