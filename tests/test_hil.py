@@ -255,3 +255,11 @@ def test_the_spin_baseline_brackets_the_session_with_the_drive_up_and_idle(tmp_p
         drive = json.loads((tmp_path / "drive.json").read_text())
         assert drive["config"]["cpus"] == rep["rt_granted"]["affinity"]
         assert "rt off" in str(drive["rt_granted"]["sched_fifo"])
+
+
+def test_the_summary_warns_when_the_modelled_can_bus_would_be_overloaded(capsys):
+    from tools.hil import _print_summary
+    _print_summary({"timing": {"ticks": 10}, "link": {"bus_load_pct": 162.3, "rtt_us": {}}})
+    assert "warning: a 162 % bus load" in capsys.readouterr().out
+    _print_summary({"timing": {"ticks": 10}, "link": {"bus_load_pct": 30.0, "rtt_us": {}}})
+    assert "warning" not in capsys.readouterr().out

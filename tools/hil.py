@@ -31,9 +31,9 @@ can take several hundred us), while the busy share stays under the SCHED_FIFO li
 def resolve_cores(choice: str, ncpu: int, rate_hz: float) -> str:
     """The node layout: "shared" (drive and controller on one core) or "split".
 
-    Why shared on a small VM: this host gives the VM about 1.5 CPUs. One busy vCPU sees
-    ~2 % steal, two busy vCPUs ~27 % (measured with two spinning processes), and steal
-    is what made positions stale and wake-ups late. On one core, with the controller
+    Why shared on a small VM: this host lets the VM keep both vCPUs busy for only a second
+    or two; after that two spinning processes see 7-27 % steal, one sees 0-3 %, and steal
+    is what makes wake-ups late. On one core, with the controller
     SCHED_FIFO and the drive SCHED_OTHER, the drive runs exactly while the controller
     waits for the position and sleeps, so the tick is never preempted."""
     if choice != "auto":
@@ -309,11 +309,23 @@ def _fmt(d: dict | None, keys) -> str:
 
 def _print_summary(rep: dict) -> None:
     t, lk, c = rep.get("timing", {}), rep.get("link", {}), rep.get("control", {})
-    print(f"  ticks {t.get('ticks')}  overruns {t.get('overruns')}  records dropped {rep.get('records_dropped')}")
-    print(f"  lateness us: {_fmt(t.get('lateness_us'), ('p50', 'p99', 'p999', 'max'))}")
+    print(f"  ticks {t.get('ticks')}  overruns {t.get('overruns')} ticks, {t.get('overrun_pct', '-')} % of deadlines"
+          f"  records dropped {rep.get('records_dropped')}")
+    print(f"  lateness us: {_fmt(t.get('lateness_us'), ('p50', 'p99', 'p999', 'max'))}"
+          f"  (same-run spin loop: {_fmt(t.get('spin_baseline_lateness_us'), ('p50', 'p99', 'p999'))})")
+    lm = t.get("late_measurements")
+    if lm:
+        print(f"  no position in the window: {lm['predicted_steps']} steps predicted, "
+              f"{lm['corrected_next_tick']} corrected a tick later ({lm['policy']})")
     print(f"  tick exec us: {_fmt(t.get('exec_us'), ('p50', 'p99', 'max'))}")
+    load = lk.get("bus_load_pct")
+    load_s = f"{load:.1f} %" if isinstance(load, (int, float)) else "-"
     print(f"  round trip us: {_fmt(lk.get('rtt_us'), ('p50', 'p99', 'max'))}  frames lost {lk.get('frames_lost')}"
-          f"  bus load {lk.get('bus_load_pct', '-')}%")
+          f"  bus load {load_s}")
+    if isinstance(load, (int, float)) and load > 100.0:
+        # the drive's model of the rig's CAN bus (worst-case frame lengths at --bitrate)
+        print(f"  warning: a {load:.0f} % bus load does not fit a real CAN bus at this bit rate: the session "
+              f"ran only because udp_multicast has no bit rate (fewer frames per period, a faster bus or CAN FD)")
     if c:
         print(f"  control: ISE {c['ISE']:.4g} IAE {c['IAE']:.4g} ITAE {c['ITAE']:.4g} ITSE {c['ITSE']:.4g}"
               f" energy {c['energy']:.4g} V^2 s")
