@@ -28,7 +28,10 @@ import socket
 import struct
 from dataclasses import dataclass
 
-import msgpack
+try:  # python-can's udp_multicast needs it too (the [multicast] extra); SocketCAN does not
+    import msgpack
+except ImportError:  # pragma: no cover - installs without the extra
+    msgpack = None
 
 _SOL_SOCKET = socket.SOL_SOCKET
 _SO_TIMESTAMPNS = 35
@@ -78,7 +81,7 @@ class UdpFastPath:
     def for_bus(cls, bus) -> "UdpFastPath | None":
         """The fast path for a python-can udp_multicast bus, or None (see the module doc)."""
         mc = getattr(bus, "_multicast", None)
-        if mc is None or type(bus).__name__ != "UdpMulticastBus" or getattr(bus, "filters", None):
+        if msgpack is None or mc is None or type(bus).__name__ != "UdpMulticastBus" or getattr(bus, "filters", None):
             return None
         try:
             sock, dest = mc._socket, mc._send_destination
