@@ -77,6 +77,12 @@ def test_realtime_session_writes_every_report_field_and_drops_no_record(tmp_path
     for name in ("lateness_hist.png", "exec_time.png", "signals.png"):
         assert (tmp_path / name).stat().st_size > 1000
     assert "Timing" in (tmp_path / "report.md").read_text()
+    # the logs alone give the same late-measurement counts as the node's own counters
+    assert dsmc(["report", str(tmp_path / "controller.mcap"), str(tmp_path / "drive.mcap"),
+                 "--out", str(tmp_path / "again")]) == 0
+    again = json.loads((tmp_path / "again" / "report.json").read_text())["timing"]["late_measurements"]
+    assert again["predicted_steps"] == lm["predicted_steps"]
+    assert again["corrected_next_tick"] == lm["corrected_next_tick"]
 
 
 def test_report_rebuilds_the_same_timing_from_the_logs_alone(tmp_path):

@@ -314,7 +314,7 @@ def _print_summary(rep: dict) -> None:
     print(f"  lateness us: {_fmt(t.get('lateness_us'), ('p50', 'p99', 'p999', 'max'))}"
           f"  (same-run spin loop: {_fmt(t.get('spin_baseline_lateness_us'), ('p50', 'p99', 'p999'))})")
     lm = t.get("late_measurements")
-    if lm:
+    if lm and lm.get("policy"):  # real time only: lockstep waits for every position
         print(f"  no position in the window: {lm['predicted_steps']} steps predicted, "
               f"{lm['corrected_next_tick']} corrected a tick later ({lm['policy']})")
     print(f"  tick exec us: {_fmt(t.get('exec_us'), ('p50', 'p99', 'max'))}")

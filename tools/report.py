@@ -54,6 +54,12 @@ def timing_section(log, rate_hz: float | None) -> dict:
            "lateness_us": _pct(late), "exec_us": {k: v for k, v in _pct(exe).items() if k != "p999"},
            "io_us": {k: v for k, v in _pct(io).items() if k != "p999"},
            "meas_age_us": {k: v for k, v in _pct(age[age >= 0]).items() if k != "p999"}}
+    if "meas" in t.dtype.names:
+        # from the log alone (the node's summary, when there is one, adds the policy)
+        m = t["meas"][age >= 0]
+        sec["late_measurements"] = {"predicted_steps": int(np.count_nonzero(m & 1)),
+                                    "held_steps": int(np.count_nonzero(m & 2)),
+                                    "corrected_next_tick": int(np.count_nonzero(m & 4))}
     if len(t) > 1:
         span_s = (int(t["deadline_ns"][-1]) - int(t["deadline_ns"][0])) * 1e-9
         sec["span_s"] = span_s
@@ -233,9 +239,9 @@ def build_report(paths: list[str], out: Path, *, summaries: dict | None = None, 
         rep["timing"]["stale_measurements_pct"] = 100.0 * st / (f + st) if (f + st) else None
         if cs.get("late_policy"):
             # what the controller did without y_k in the window (docs/hil.md, --late)
-            rep["timing"]["late_measurements"] = {
-                "policy": cs["late_policy"], "predicted_steps": cs.get("predicted_steps", 0),
-                "corrected_next_tick": cs.get("late_corrected", 0)}
+            rep["timing"].setdefault("late_measurements", {}).update(
+                policy=cs["late_policy"], predicted_steps=cs.get("predicted_steps", 0),
+                corrected_next_tick=cs.get("late_corrected", 0))
     cpu = {k: (summaries.get(k) or {}).get("process_while_running", {}).get("cpu_per_cycle_us")
            for k in ("controller", "drive")}
     if any(v is not None for v in cpu.values()):
