@@ -17,16 +17,7 @@ import numpy as np
 
 now_ns = time.monotonic_ns
 
-__all__ = ["now_ns", "sleep_until", "spin_until", "measure_spin_baseline", "percentiles_us"]
-
-
-def spin_until(deadline_ns: int) -> int:
-    """Busy-wait until `deadline_ns` (monotonic ns); returns the wake-up time, ns."""
-    clock = now_ns
-    t = clock()
-    while t < deadline_ns:
-        t = clock()
-    return t
+__all__ = ["now_ns", "sleep_until", "measure_spin_baseline", "percentiles_us"]
 
 
 def sleep_until(deadline_ns: int, spin_ns: int, on_wake=None) -> int:

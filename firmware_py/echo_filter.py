@@ -9,7 +9,11 @@ Link's own-id filter stays as the second line, so a refused filter changes only 
 """
 from __future__ import annotations
 
-from firmware_py.link import Link
+import ctypes
+import socket
+import struct
+
+from firmware_py.link import Link, _udp_socket
 
 _SO_ATTACH_FILTER = 26
 _BPF_LDB_ABS, _BPF_JEQ, _BPF_JGE, _BPF_RET = 0x30, 0x15, 0x35, 0x06
@@ -67,10 +71,6 @@ def install_echo_filter(link: Link, also_drop=()) -> str:
     echoes and the drive's DRIVE_STATUS would be three per tick. The Link's own-id filter stays
     as the second line. Returns what was done (for the session log); never raises.
     """
-    import ctypes
-    import socket
-    import struct
-    from firmware_py.link import _udp_socket
     sock = _udp_socket(link.bus)
     if sock is None:
         return "not a udp_multicast bus: nothing to do"

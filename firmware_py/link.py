@@ -287,6 +287,10 @@ class Link:
         self._closed = False
         # python-can's udp_multicast wire format on the bus's own socket (None: python-can's path)
         self.fast = UdpFastPath.for_bus(bus)
+        self._recv_any = self.fast.recv if self.fast is not None else bus.recv
+        self.bad_kept = 0
+        """entries ever appended to `bad_frames` (malformed frames and undecodable datagrams):
+        a reader that logs them takes the last `bad_kept - seen` of the deque"""
 
     # ---- send
     def send_frame(self, frame: str | FrameDef, *, counter: int | None = None, **values: Any) -> bool:
@@ -364,12 +368,13 @@ class Link:
 
     def _keep_bad(self, aid: int, data: Any, kind: str, message: str) -> None:
         self.bad_frames.append(BadFrame(time.monotonic_ns(), aid, bytes(data), kind, message))
+        self.bad_kept += 1
 
     def _recv_raw(self, timeout: float) -> can.Message | RawFrame | None:
+        """The next datagram/message within `timeout` s, or None; a receive error is counted
+        (and an undecodable datagram kept in `bad_frames`), never raised."""
         try:
-            if self.fast is not None:
-                return self.fast.recv(timeout)
-            return self.bus.recv(timeout)
+            return self._recv_any(timeout)
         except (can.CanError, ValueError, OSError) as e:
             self.stats.bus_errors += 1
             if isinstance(e, ValueError):
@@ -385,20 +390,14 @@ class Link:
         """
         out: list = [] if sink is None else sink if isinstance(sink, list) else None
         n = 0
-        errors = 0
-        fast = self.fast
+        st = self.stats
+        errors0 = st.bus_errors
         for _ in range(max_frames):
-            try:
-                msg = fast.recv(0.0) if fast is not None else self.bus.recv(0)
-            except (can.CanError, ValueError, OSError) as e:
-                self.stats.bus_errors += 1
-                if isinstance(e, ValueError):
-                    self._keep_bad(-1, b"", "bus_error", str(e))
-                errors += 1
-                if errors > 16:
-                    break
-                continue
+            before = st.bus_errors
+            msg = self._recv_raw(0.0)
             if msg is None:
+                if st.bus_errors != before and st.bus_errors - errors0 <= 16:
+                    continue  # that was a bad datagram, not an empty socket: read on
                 break
             d = self._accept(msg)
             if d is None:

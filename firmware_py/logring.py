@@ -333,9 +333,13 @@ class Ring:
         self._hdr[_H_HEAD] = head  # publish after the data (see module docstring)
         return True
 
-    def mark_closed(self) -> None:
-        """Tell the consumer the producer has finished (clean exit)."""
+    def mark_closed(self) -> bool:
+        """Tell the consumer the producer has finished (clean exit). False if this ring was
+        already unmapped here (`close`), so nothing could be told."""
+        if self._hdr is None:
+            return False
         self._hdr[_H_CLOSED] = 1
+        return True
 
     # ---------------------------------------------------------------- consumer
     def read(self, max_rows: int | None = None) -> np.ndarray:

@@ -403,12 +403,7 @@ class LoggerProcess:
         """Mark the rings closed, wait for the logger to drain and finish the file;
         SIGTERM it (it still finishes the file) after ``timeout_s``.  Returns its exit code."""
         atexit.unregister(self._stop_at_exit)
-        unmarked = 0
-        for r in self.rings:
-            try:
-                r.mark_closed()
-            except (TypeError, ValueError):  # its owner unmapped it already
-                unmarked += 1
+        unmarked = sum(not r.mark_closed() for r in self.rings)  # False: its owner unmapped it
         if self._proc is None:
             return None
         # a ring it cannot be told about keeps the logger waiting: SIGTERM it soon instead

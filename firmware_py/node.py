@@ -579,9 +579,8 @@ class Node:
             while True:
                 drain(sink)
                 t_io = clockf()
-                if self._pos_new and (self._pos_sample == kk if by_sample else self._pos_arrival_ns >= wake):
-                    break
-                if t_io >= t_phase:
+                fresh = self._pos_new and (self._pos_sample == kk if by_sample else self._pos_arrival_ns >= wake)
+                if fresh or t_io >= t_phase:
                     break
                 if block:
                     # yield the core until a frame comes (the drive, when it shares this
@@ -592,16 +591,13 @@ class Node:
             t_b = t_io
             io = t_a - wake
             if self._pos_new:
-                fresh = self._pos_sample == kk if by_sample else self._pos_arrival_ns >= wake
                 # the position watchdog counts any new position, fresh or late: the drive is alive
                 sup.on_position(True, t_b)
                 if sup.state == RUNNING:
                     self._have_pos = True
                 self._pos_new = False
-            else:
-                fresh = False
-                if self._pos_alive:
-                    sup.on_position(True, t_b)
+            elif self._pos_alive:
+                sup.on_position(True, t_b)
             self._pos_alive = False
             st = sup.poll(t_b)
             age = -1

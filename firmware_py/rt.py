@@ -104,9 +104,7 @@ def apply_rt(mode: str = "auto", *, cpu: int | None = None, period_ns: int = 1_0
                             "throttling (~50 ms stalls each second), stays SCHED_OTHER")
     else:
         try:
-            # RESET_ON_FORK: the logger (spawned later) must not inherit RT priority
-            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
-                                  os.sched_param(FIFO_PRIORITY))
+            fifo(FIFO_PRIORITY)
             ok["sched_fifo"] = FIFO_PRIORITY
         except (AttributeError, OSError) as e:
             no["sched_fifo"] = f"sched_setscheduler: {e}"
@@ -127,9 +125,10 @@ def freeze_gc() -> None:
     gc.disable()
 
 
-def thaw_gc() -> None:
-    gc.unfreeze()
-    gc.enable()
+def fifo(priority: int) -> None:
+    """SCHED_FIFO at `priority` for this thread, reset on fork (a logger spawned later must
+    not inherit RT priority). :raises OSError, AttributeError: if the OS refuses."""
+    os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(priority))
 
 
 def set_fifo(enabled: bool) -> bool:
@@ -138,8 +137,7 @@ def set_fifo(enabled: bool) -> bool:
     loop under SCHED_FIFO would be throttled)."""
     try:
         if enabled:
-            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
-                                  os.sched_param(FIFO_PRIORITY))
+            fifo(FIFO_PRIORITY)
         else:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         return True

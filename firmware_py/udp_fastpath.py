@@ -106,7 +106,7 @@ class UdpFastPath:
             if not 0 <= arbitration_id < 0x800 or n > 8:
                 raise ValueError(f"not a classic 11-bit frame: id 0x{arbitration_id:x}, {n} bytes")
             parts = self._parts[(arbitration_id, n)] = _pack_parts(arbitration_id, n)
-        return parts[0] + bytes(data) + parts[1]
+        return parts[0] + data + parts[1]  # bytes + any buffer is bytes: no extra copy
 
     def send(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> None:
         """:raises OSError: if the socket refuses (the Link counts a tx error)."""

@@ -48,11 +48,11 @@ import numpy as np
 from firmware_py.echo_filter import install_echo_filter
 from firmware_py.link import Link, open_link, parse_bus_spec
 from firmware_py.logring import EventRing, Field, PLANT_FIELDS, Ring
-from firmware_py.protocol import (DEFAULT_DRIVE_NODE_ID, FRAMES, DriveFlags, DriveState,
+from firmware_py.protocol import (DEFAULT_DRIVE_NODE_ID, FRAMES, DriveFlags, DriveState, bus_load_pct,
                                   DriveStateRequest, VoltageFlags, frame_bits, frame_time_s,
                                   quantize_position_m, quantize_positions)
 from firmware_py.protocol import SYNC as SYNC_FRAME
-from firmware_py.rt import process_usage, usage_between
+from firmware_py.rt import fifo, process_usage, usage_between
 from plant_sim.disturbances import DisturbanceConfig, XiX, xi_y, xi_y_at
 from plant_sim.integrator import BatchRK4
 from plant_sim.model import PAPER_MODEL, LinearModel
@@ -454,8 +454,6 @@ class DriveNode:
                     os.sched_setaffinity(self._logger.pid, cfg.logger_cpus)
                 except OSError as e:
                     self._event("note", f"logger affinity not set: {e}")
-        else:
-            self._link_row = _PlainRecord(LINK_FIELDS)
         self._event("boot", "drive node up", pid=os.getpid(), mode=cfg.mode, trigger=cfg.trigger,
                     echo_filter=self.echo_filter)
         gc.collect()
@@ -470,7 +468,7 @@ class DriveNode:
         if self.cfg.mode != "realtime" or self.cfg.rt == "off":
             return {"sched_fifo": f"not requested (mode {self.cfg.mode}, rt {self.cfg.rt})"}
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(DRIVE_FIFO_PRIORITY))
+            fifo(DRIVE_FIFO_PRIORITY)
             return {"sched_fifo": DRIVE_FIFO_PRIORITY}
         except (AttributeError, OSError) as e:
             return {"sched_fifo": f"refused: {e}"}
@@ -558,14 +556,14 @@ class DriveNode:
             timeout = min(MAX_BLOCK_S, max(0.0, (wake - clock()) * 1e-9))
             d = link.recv(timeout)
             if d is None:
-                if link.stats.bad_frames != self._bad_seen:
+                if link.bad_kept != self._bad_seen:
                     self._log_bad_frames()
                 continue
             # Whatever queued up meanwhile (the drive was descheduled): handled in order, but
             # of several SYNCs only the newest is acted on, so a drive that fell behind
             # catches up at once instead of answering stale SYNCs (counted in sync_skipped).
             batch = link.drain()
-            if link.stats.bad_frames != self._bad_seen:
+            if link.bad_kept != self._bad_seen:
                 self._log_bad_frames()
             if batch:
                 batch.insert(0, d)
@@ -861,6 +859,9 @@ class DriveNode:
 
     def _write_link_row(self, t_ns: int, turnaround: int) -> None:
         r = self._link_row
+        if r is None:  # no log: only keep the flags current (drive_status sends them)
+            self._flags_now()
+            return
         w = r.words
         st = self.link.stats
         w[0] = t_ns
@@ -876,17 +877,17 @@ class DriveNode:
         w[10] = turnaround
         w[11] = st.bad_frames
         w[12] = st.counter_jumps
-        if self._linkr is not None:
-            self._linkr.write(r.row)
+        self._linkr.write(r.row)
 
     def _event(self, kind: str, text: str = "", **fields: Any) -> None:
         if self._events is not None:
             self._events.emit(time.monotonic_ns(), kind, text, **fields)
 
     def _log_bad_frames(self) -> None:
-        st = self.link.stats
-        new = st.bad_frames - self._bad_seen
-        self._bad_seen = st.bad_frames
+        # by the Link's count of kept entries, not stats.bad_frames: undecodable datagrams are
+        # kept too (bus errors), and counting only the bad frames would log the wrong ones
+        new = self.link.bad_kept - self._bad_seen
+        self._bad_seen = self.link.bad_kept
         recent = list(self.link.bad_frames)[-min(new, len(self.link.bad_frames)):] if new > 0 else []
         now = time.monotonic_ns()
         win_start, n = self._ev_window
@@ -913,7 +914,7 @@ class DriveNode:
         # simulated time, i.e. what the same traffic would load a rig running at the rate.
         window_s = self.plant.k * self.h_s if self.lockstep else running_ns * 1e-9
         by_dlc = {d: n / window_s for d, n in enumerate(self._run_frames_by_dlc) if n} if window_s > 0 else {}
-        load = sum(r * frame_bits(d) for d, r in by_dlc.items()) * 100.0 / cfg.bitrate if by_dlc else 0.0
+        load = bus_load_pct(by_dlc, cfg.bitrate)
         wall_s = (now - self._t_boot_ns) * 1e-9
         all_bits = sum(n * frame_bits(d) for d, n in enumerate(self.dlc_tx)) + \
             sum(n * frame_bits(d) for d, n in enumerate(self.dlc_rx))
@@ -963,11 +964,3 @@ class DriveNode:
             "events_suppressed": self.events_suppressed,
             "log": {"path": cfg.log_path, "rings": self.log_stats},
         }
-
-
-class _PlainRecord:
-    """A staging row like logring.Record when no log is written."""
-
-    def __init__(self, fields):
-        self.row = np.zeros(sum(max(f.length, 1) for f in fields))
-        self.words = self.row.view(np.int64)

@@ -64,11 +64,6 @@ def bench_rt(seconds: float = 3.0) -> dict:
     return out
 
 
-def _stats_ns(a) -> dict:
-    a = np.asarray(a, float)
-    return {"median_ns": float(np.median(a)), "p99_ns": float(np.percentile(a, 99)), "n": int(a.size)}
-
-
 def bench_kernel() -> dict:
     from firmware_py.gainfile import load_gain_file
     from firmware_py.kernels import make_kernel
@@ -176,12 +171,6 @@ def bench_gains(out: Path) -> dict:
     return run_benchmark(out / "gains")
 
 
-def _stale_pct(rep: dict) -> float | None:
-    c = rep.get("nodes", {}).get("controller", {}) or {}
-    f, s = c.get("fresh_measurements"), c.get("stale_measurements")
-    return 100.0 * s / (f + s) if f is not None and s is not None and (f + s) else None
-
-
 def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000), cooldown_s: float = 20.0) -> dict:
     """Real-time sessions of the paper's AEM-DSMC at each rate, in the layout `dsmc hil`
     picks (--cores auto), with 10 RK4 substeps per period at every rate (the drive's
@@ -217,12 +206,12 @@ def bench_hil(out: Path, duration_s: float = 10.0, rates=(1000, 2000, 5000), coo
                            "rtt_us": rep.get("link", {}).get("rtt_us"),
                            "spin_baseline_lateness_us": t.get("spin_baseline_lateness_us"),
                            "lateness_ratio_to_spin": t.get("lateness_ratio_to_spin"),
-                           "stale_pct": _stale_pct(rep),
+                           "stale_pct": t.get("stale_measurements_pct"),
                            "late_measurements": t.get("late_measurements"),
                            "cpu_per_cycle_us": t.get("cpu_per_cycle_us"),
                            "cores": rep.get("session_run", {}).get("cores"),
                            "offline_ratio": rep.get("offline_ratio"),
-                           "host": (rep.get("nodes", {}).get("controller", {}) or {}).get("host"),
+                           "host": t.get("host"),
                            "records_dropped": rep.get("records_dropped"), "cooldown_s": cooldown_s if i else 0.0}
     return res
 

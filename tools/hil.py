@@ -228,10 +228,7 @@ def run(args: argparse.Namespace) -> int:
     for name in ("controller.mcap", "drive.mcap", "controller.json", "drive.json", "report.json", "report.md"):
         (out / name).unlink(missing_ok=True)
     session = Session(out)
-    stopped_by_user = {"flag": False}
-
     def on_signal(signum, _frame):
-        stopped_by_user["flag"] = True
         raise KeyboardInterrupt
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

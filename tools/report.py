@@ -18,7 +18,9 @@ from firmware_py.mcaplog import read_mcap
 from tools.metrics import control_metrics
 
 
-def _pct(a: np.ndarray, qs=(50, 99, 99.9), scale: float = 1e-3) -> dict[str, float | None]:
+def _pct(a: np.ndarray, qs=(50, 99, 99.9)) -> dict[str, float | None]:
+    """Percentiles (and max) of ns values, in us."""
+    scale = 1e-3
     a = np.asarray(a, float)
     keys = {50: "p50", 99: "p99", 99.9: "p999"}
     if a.size == 0:
