@@ -277,7 +277,7 @@ def _run(step_ns, lateness_us, cal_ns=100.0, allocs=0):
     return {"schema": "dsmc-bench/1", "config": {"suites": ["calibration", "kernel", "loop"]},
             "calibration": {"numpy_ns": {"p50": cal_ns}, "python_ns": {"p50": 1.0}},
             "kernel": {"aem-dsmc/sign": {"step_ns": {"p50": step_ns}, "alloc_bytes_per_step": allocs}},
-            "loop": {"1000": {"firmware": {"lateness_us": {"p99": lateness_us}}}}}
+            "loop": {"1000": {"firmware": {"lateness_us": {"p99": lateness_us}, "overrun_pct": 0.0}}}}
 
 
 def test_spread_sets_each_tolerance_from_the_runs_and_leaves_the_noisy_unjudged():
@@ -306,6 +306,45 @@ def test_a_figure_newer_than_some_runs_gets_its_tolerance_from_those_that_have_i
     assert "loop.1000.firmware.lateness_us.p99" not in spread(runs, [f"r{i}" for i in range(11)])["tolerances"]
 
 
+def _loop_run(floor_us, overrun_pct):
+    return {"schema": "dsmc-bench/1", "config": {"suites": ["calibration", "loop"]},
+            "calibration": {"numpy_ns": {"p50": 1.0}, "python_ns": {"p50": 1.0}},
+            "loop": {"2000": {"firmware": {"exec_floor_us": floor_us, "overrun_pct": overrun_pct}}}}
+
+
+def test_tick_work_is_judged_only_where_the_loop_held_its_rate_in_both_runs():
+    """A quiet host's 2 kHz loop that holds its rate idles before each tick and pays 65-69 us
+    for it; a loaded one that skips 43 % runs its ticks back to back for 44 us: not a regression."""
+    from tools.timing.check import compare
+
+    key = "loop.2000.firmware.exec_floor_us"
+    loaded, quiet, slower = _loop_run(44.0, 43.0), _loop_run(67.0, 0.2), _loop_run(100.0, 0.5)
+    res = compare(loaded, quiet, ["loop"], {key: 0.3}, [])
+    assert res["passed"] and res["noise"]["unjudged"][key].startswith("baseline: the 2000 Hz loop skipped 43 %")
+    res = compare(quiet, loaded, ["loop"], {key: 0.3}, [])
+    assert res["passed"] and res["noise"]["unjudged"][key].startswith("now: the 2000 Hz loop skipped 43 %")
+    # both held: judged, and a tick 50 % slower is a regression
+    assert [r["key"] for r in compare(quiet, slower, ["loop"], {key: 0.3}, [])["regressions"]] == [key]
+    # a --tolerance naming the key exactly judges it anyway (a baseline taken moments before)
+    assert [r["key"] for r in compare(loaded, _loop_run(70.0, 43.0), ["loop"], {}, [(key, 0.3)])["regressions"]] == [key]
+    assert compare(loaded, _loop_run(70.0, 43.0), ["loop"], {}, [("loop.*", 0.3)])["passed"]
+
+
+def test_the_spread_and_the_baseline_of_a_held_figure_come_from_the_runs_that_held_its_rate():
+    from tools.timing.check import merged_baseline, spread
+
+    runs = [_loop_run(66.0 + i, 0.1) for i in range(6)] + [_loop_run(40.0, 40.0), _loop_run(30.0, 60.0)]
+    names = [f"r{i}" for i in range(len(runs))]
+    key = "loop.2000.firmware.exec_floor_us"
+    doc = spread(runs, names)
+    assert doc["runs_with_figure"][key] == 6 and doc["spread"][key] == round(70.5 / 66.5 - 1, 4)
+    base = merged_baseline(runs, names)["loop"]["2000"]["firmware"]
+    assert base["exec_floor_us"] == 68.5 and base["overrun_pct"] == 0.1
+    # fewer than half held it: the median of all, and a baseline that did not hold the rate
+    base = merged_baseline(runs[:2] + runs[6:] + [_loop_run(35.0, 50.0)], names[:5])["loop"]["2000"]["firmware"]
+    assert base["overrun_pct"] == 40.0
+
+
 def test_the_merged_baseline_is_the_median_of_normalised_runs_and_the_least_of_counts():
     from tools.timing.check import merged_baseline
 
@@ -317,6 +356,26 @@ def test_the_merged_baseline_is_the_median_of_normalised_runs_and_the_least_of_c
     doc = merged_baseline([_run(1000.0, 5.0, allocs=8), _run(1000.0, 5.0, allocs=0)], ["a", "b"])
     assert doc["kernel"]["aem-dsmc/sign"]["alloc_bytes_per_step"] == 0
     assert doc["counts_varied"] == {"kernel.aem-dsmc/sign.alloc_bytes_per_step": [8, 0]}
+
+
+def test_the_merged_baseline_is_divided_by_the_same_calibration_a_check_divides_it_by():
+    """compare divides a figure by the calibration taken while its suite ran where both runs
+    have one: the merged baseline carries the runs' median of that one, so that a run checked
+    against a baseline made from it alone has ratio 1."""
+    from tools.timing.check import compare, merged_baseline
+
+    def run(step_ns, whole_ns, during_kernel_ns):
+        doc = _run(step_ns, 1.0, whole_ns)
+        doc["calibration"]["by_suite"] = {"kernel": {"numpy_ns": {"p50": during_kernel_ns}, "python_ns": {"p50": 1.0}}}
+        return doc
+
+    runs = [run(1000.0, 100.0, 200.0), run(1500.0, 100.0, 300.0), run(1300.0, 200.0, 200.0)]
+    base = merged_baseline(runs, ["a", "b", "c"])
+    assert base["calibration"]["by_suite"]["kernel"]["numpy_ns"]["p50"] == 200.0
+    assert base["kernel"]["aem-dsmc/sign"]["step_ns"]["p50"] == 1000.0      # median of 5, 5, 6.5 x 200
+    key = "kernel.aem-dsmc/sign.step_ns.p50"
+    assert compare(base, runs[0], ["kernel"], {key: 0.05}, [])["noise"]["largest_ratios"][key] == 1.0
+    assert compare(base, runs[2], ["kernel"], {key: 0.05}, [])["noise"]["largest_ratios"][key] == 1.3
 
 
 def test_a_figure_regresses_only_if_it_regressed_in_every_attempt():

@@ -10,19 +10,23 @@ Every figure the schema compares (`schema.compared`) is judged on its own:
     count         a regression when now > baseline (no tolerance: one more is a regression)
 A figure the baseline has and the run lacks (a suite that failed) is a regression. A ratio
 figure without a tolerance (none derived, none given) is not judged: check.json lists it in
-noise.unjudged with why. A suite with a regression is measured again (`--retries`, default 2)
-and a figure counts as regressed only if it regressed in every attempt (`merge_attempts`): this
-VM has slow phases of seconds to minutes in which everything runs up to 2x slower, not alike;
-a change of the code slows every attempt.
+noise.unjudged with why, as it does a `held` figure (schema.py) of a rate the loop did not hold
+in one of the two runs, unless a --tolerance names that key exactly (a baseline taken moments
+before, in the same regime, as the timing tests take theirs). A suite with a regression is
+measured again (`--retries`, default 2) and a figure counts as regressed only if it regressed
+in every attempt (`merge_attempts`): this VM has slow phases of seconds to minutes in which
+everything runs up to 2x slower, not alike; a change of the code slows every attempt.
 
 Tolerances: `--spread` divides each figure of each run by its calibration and sets tolerance =
-max(FLOOR, MARGIN x (P90 / P10 - 1)) over the runs that have it (at least MIN_RUNS of them;
-`runs_with_figure` lists the figures fewer runs had), rounded up to the percent (the runs' max /
-min is recorded beside it: a slow phase is what the retries are for); a figure whose tolerance
-would exceed CAP is too noisy to judge on this machine and is recorded as such. The baseline
-(`merged_baseline`) is the runs' median of each figure: a single run may have been taken in a
-fast or a slow phase. tools/bench_tolerances.json and tools/bench_baseline.json are the
-committed result (README says from which runs, and the command).
+max(FLOOR, MARGIN x (P90 / P10 - 1)) over the runs that have it (a `held` figure: the runs that
+held its rate), at least MIN_RUNS of them (`runs_with_figure` lists the figures fewer runs had),
+rounded up to the percent (the runs' max / min is recorded beside it: a slow phase is what the
+retries are for); a figure whose tolerance would exceed CAP is too noisy to judge on this
+machine and is recorded as such. The baseline (`merged_baseline`) is the runs' median of each
+figure (a `held` figure's over the runs that held its rate, if at least half did): a single run
+may have been taken in a fast or a slow phase. tools/bench_tolerances.json and
+tools/bench_baseline.json are the committed result (README says from which runs, and the
+command).
 """
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.timing.schema import SCHEMA, compared
+from tools.timing.schema import SCHEMA, compared, held_problem
 
 MARGIN = 1.5
 FLOOR = 0.05
@@ -139,6 +143,10 @@ def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
                 regressions.append({"key": key, "baseline": bval, "now": nval, "ratio": None, "tolerance": 0})
             continue
         tol = tolerance_for(key, derived, given)
+        unheld = _unheld(key, base, now) if fig.held and all(pat != key for pat, _ in given) else None
+        if unheld:
+            unjudged[key] = unheld
+            continue
         if tol is None:
             unjudged[key] = "no tolerance derived (too noisy on the machine the tolerances came from, or new)"
             continue
@@ -149,9 +157,7 @@ def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
         if not bval or not nval:
             unjudged[key] = "zero in one run: no ratio"
             continue
-        suite = key.split(".")[0]
-        both = all(suite in d.get("calibration", {}).get("by_suite", {}) for d in (base, now))
-        s = suite if both else ""
+        s = _common_suite(key, (base, now))
         r = (nval / calibration_of(now, fig.norm, s)) / (bval / calibration_of(base, fig.norm, s))
         if fig.compare == "higher":
             r = 1.0 / r
@@ -162,13 +168,31 @@ def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
         "calibration_now_over_baseline": {
             n: round(calibration_of(now, n) / calibration_of(base, n), 4) for n in ("python", "numpy")
             if now.get("calibration") and base.get("calibration")},
-        "steal_pct": {"baseline": base.get("machine", {}).get("steal_pct"), "now": now.get("machine", {}).get("steal_pct")},
+        "steal_pct": {"baseline": base.get("machine", {}).get("steal_pct"),
+                      "now": now.get("machine", {}).get("steal_pct")},
         "loadavg_1min": {"baseline": base.get("machine", {}).get("loadavg_1min"),
                          "now": now.get("machine", {}).get("loadavg_1min")},
         "judged": judged, "unjudged": unjudged,
         "largest_ratios": dict(sorted(worst.items(), key=lambda kv: -kv[1])[:10]),
     }
     return {"passed": not regressions, "suites": suites, "regressions": regressions, "noise": noise}
+
+
+def _common_suite(key: str, docs) -> str:
+    """The key's suite if every run in `docs` has a calibration taken while it ran (then each
+    is divided by that one), else "" (each by its whole run's): runs compared or pooled must
+    be divided alike."""
+    suite = key.split(".")[0]
+    return suite if all(suite in d.get("calibration", {}).get("by_suite", {}) for d in docs) else ""
+
+
+def _unheld(key: str, base: dict, now: dict) -> str | None:
+    """Why a `held` figure is not judged (its rate not held in one of the runs), or None."""
+    for name, doc in (("baseline", base), ("now", now)):
+        why = held_problem(doc, key)
+        if why:
+            return f"{name}: {why}: a tick's work and lateness at a rate the loop does not hold are the host's"
+    return None
 
 
 def spread(runs: list[dict], names: list[str]) -> dict:
@@ -178,8 +202,8 @@ def spread(runs: list[dict], names: list[str]) -> dict:
     figs: dict = {}
     for r in runs:
         for key, (fig, v) in compared(r, suites).items():
-            if fig.compare in ("lower", "higher") and v:
-                values.setdefault(key, []).append(v / calibration_of(r, fig.norm))
+            if fig.compare in ("lower", "higher") and v and not (fig.held and held_problem(r, key)):
+                values.setdefault(key, []).append(v / calibration_of(r, fig.norm, _common_suite(key, runs)))
                 figs[key] = fig
     tolerances, too_noisy, spreads, extremes = {}, {}, {}, {}
     fewer: dict[str, int] = {}
@@ -207,14 +231,23 @@ def spread(runs: list[dict], names: list[str]) -> dict:
 
 def merged_baseline(runs: list[dict], names: list[str]) -> dict:
     """One baseline from several runs: every compared figure the median of the runs' own
-    (value / calibration), times the runs' median calibration; a count the smallest of the
-    runs' (the host can only add overruns; `counts_varied` names any that differed); the rest
+    (value / calibration), times the runs' median calibration (each the one compare divides
+    it by: the calibration taken while its suite ran, where every run has one); a count the
+    smallest of the runs' (the host can only add overruns; `counts_varied` names any that differed); the rest
     from the first run."""
     suites = sorted(set.intersection(*(set(r.get("config", {}).get("suites", [])) for r in runs)))
     doc = json.loads(json.dumps(runs[0]))
-    cal = {n: float(np.median([calibration_of(r, n) for r in runs])) for n in ("python", "numpy")}
-    for n in ("python", "numpy"):
+    norms = ("python", "numpy")
+    cal = {n: float(np.median([calibration_of(r, n) for r in runs])) for n in norms}
+    for n in norms:
         doc["calibration"][f"{n}_ns"]["p50"] = round(cal[n], 3)
+    for suite in list(doc["calibration"].get("by_suite", {})):
+        if _common_suite(suite, runs):
+            for n in norms:
+                doc["calibration"]["by_suite"][suite][f"{n}_ns"]["p50"] = round(
+                    float(np.median([calibration_of(r, n, suite) for r in runs])), 3)
+        else:  # not every run has it: the baseline is divided by its whole run's, as compare then does
+            del doc["calibration"]["by_suite"][suite]
     figs = [compared(r, suites) for r in runs]
     varied: dict = {}
     for key, (fig, v0) in figs[0].items():
@@ -226,9 +259,12 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
                 varied[key] = vals
             _set(doc, key, min(vals))
             continue
-        c = cal.get(fig.norm, 1.0)
-        norm = [f[key][1] / calibration_of(r, fig.norm) for f, r in zip(figs, runs)]
-        _set(doc, key, round(float(np.median(norm)) * c, 6))
+        suite = _common_suite(key, runs)
+        pairs = list(zip(figs, runs))
+        held = [(f, r) for f, r in pairs if not held_problem(r, key)] if fig.held else pairs
+        pool = held if 2 * len(held) >= len(pairs) else pairs
+        norm = [f[key][1] / calibration_of(r, fig.norm, suite) for f, r in pool]
+        _set(doc, key, round(float(np.median(norm)) * calibration_of(doc, fig.norm, suite), 6))
     doc["counts_varied"] = varied
     doc["merged_from"] = [{"file": n, "created_unix_s": r.get("created_unix_s"),
                            **{k: r.get("machine", {}).get(k) for k in ("steal_pct", "loadavg_1min")}}

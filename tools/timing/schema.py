@@ -11,6 +11,13 @@ A figure's key is its path in bench.json joined by dots, e.g. `kernel.aem-dsmc/s
     count    compared exactly (allocations, gc collections, overruns at the generous rate)
     info     recorded, not compared (the context of a run: references, configuration, tails
              too noisy on this machine to judge; README says which and why)
+
+A figure marked `held` (the firmware loop's tick work, lateness and overruns at a rate) is
+judged only where the loop held that rate in both runs (`held_problem`): on this VM a tick
+costs 2-3x more when the loop idles before it than when it runs late, back to back (10 kHz:
+an undisturbed tick 21.6 us in a loaded sitting whose loop skipped 69 % of its deadlines,
+34-43 us in a quiet one that skipped 26-42 %), so at a rate the loop does not hold the figure
+measures the host's regime, not the code.
 """
 from __future__ import annotations
 
@@ -22,7 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tools.verdict import OVERRUN_PCT_MAX
+
 SCHEMA = "dsmc-bench/1"
+HELD_OVERRUN_PCT = OVERRUN_PCT_MAX
+"""a loop holds its rate when it skips at most this share of its deadlines (%): the share a
+HIL session's verdict calls a starved loop beyond"""
 
 
 @dataclass(frozen=True)
@@ -32,6 +44,7 @@ class Figure:
     unit: str
     norm: str = "none"  # the calibration workload it is divided by: numpy | python | none
     doc: str = ""
+    held: bool = False  # judged only where the loop held the figure's rate in both runs (module doc)
 
 
 FIGURES: tuple[Figure, ...] = (
@@ -45,16 +58,18 @@ FIGURES: tuple[Figure, ...] = (
     Figure("kernel.reference.*.step_ns.p50", "info", "ns", doc="the references' own step"),
     Figure("loop.*.spin_*", "info", "", doc="the references: the machine's floor, not our code"),
     Figure("loop.*.firmware.without.*", "info", "", doc="the RT ablation: context"),
-    Figure("loop.*.firmware.exec_us.p50", "lower", "us", doc="the tick's work (the sync window excluded); not normalised:"
-           " the loop runs pinned, under SCHED_FIFO at 1 kHz, the calibration in the bench's own CFS process"),
-    Figure("loop.*.firmware.exec_us.p99", "lower", "us", doc="the tick's work, tail"),
-    Figure("loop.*.firmware.exec_floor_us", "lower", "us", "python",
-           "the work of a tick with a step, 5th percentile: its cost undisturbed, over the python "
-           "calibration (a slower host regime is not a regression)"),
-    Figure("loop.*.firmware.lateness_us.p50", "lower", "us", doc="wake-up lateness (scheduling: not normalised)"),
-    Figure("loop.*.firmware.lateness_us.p99", "lower", "us"),
-    Figure("loop.*.firmware.lateness_us.p999", "lower", "us"),
-    Figure("loop.*.firmware.overrun_pct", "lower", "%"),
+    Figure("loop.*.firmware.exec_us.p50", "lower", "us", "python", "the tick's work (the sync window excluded): the "
+           "typical tick pays for the host's slow phases as the calibration taken while the loop suite ran does (14 "
+           "runs at 1 kHz: P90/P10 61 % raw, 40 % over it)", held=True),
+    Figure("loop.*.firmware.exec_us.p99", "lower", "us", "python", "the tick's work, tail", held=True),
+    Figure("loop.*.firmware.exec_floor_us", "lower", "us", doc="the work of a tick with a step, 5th percentile: its "
+           "cost undisturbed, which a slow phase of the host hardly moves (14 runs at 1 kHz: P90/P10 27 % raw, 41 % "
+           "over the calibration): not normalised", held=True),
+    Figure("loop.*.firmware.lateness_us.p50", "lower", "us", doc="wake-up lateness (scheduling: not normalised)",
+           held=True),
+    Figure("loop.*.firmware.lateness_us.p99", "lower", "us", held=True),
+    Figure("loop.*.firmware.lateness_us.p999", "lower", "us", held=True),
+    Figure("loop.*.firmware.overrun_pct", "lower", "%", held=True),
     Figure("loop.200.firmware.overruns_own", "count", "deadlines", doc="overruns of the loop's own making at 200 Hz"),
     Figure("loop.200.firmware.overruns", "info", "deadlines", doc="all overruns at 200 Hz (the host's too)"),
     Figure("loop.200.firmware.gc_collections", "count", "collections", doc="gc collections inside the loop"),
@@ -112,6 +127,18 @@ def compared(doc: dict, suites: list[str]) -> dict[str, tuple[Figure, float]]:
                 continue
             out[k] = (f, v)
     return out
+
+
+def held_problem(doc: dict, key: str) -> str | None:
+    """Why the loop of a `held` figure's rate did not hold it in the run `doc` (it skipped more
+    than HELD_OVERRUN_PCT % of its deadlines, or has no overrun figure), or None."""
+    rate = key.split(".")[1]
+    pct = doc.get("loop", {}).get(rate, {}).get("firmware", {}).get("overrun_pct")
+    if not isinstance(pct, (int, float)) or isinstance(pct, bool):
+        return f"no loop.{rate}.firmware.overrun_pct"
+    if pct > HELD_OVERRUN_PCT:
+        return f"the {rate} Hz loop skipped {pct:.3g} % of its deadlines (held: <= {HELD_OVERRUN_PCT:g} %)"
+    return None
 
 
 def cpu_model() -> str:
