@@ -84,6 +84,28 @@ def test_a_forged_command_with_the_next_counter_makes_the_genuine_one_a_counted_
     assert drive.bad_frames[-1].kind == "counter_repeat"
 
 
+def test_a_frame_the_node_refused_and_the_genuine_one_with_its_counter_are_two_senders(trio):
+    """The node refuses a forgery that came first (`unuse`); the genuine frame with the same
+    counter is taken and counted as `counter_reused`: the evidence a merely late frame, the only
+    one with its counter, never leaves."""
+    ctrl, drive, intruder = trio
+    ctrl.send_frame("voltage_cmd", voltage_v=1.0, flags=P.VoltageFlags.ENABLE)  # counter 0
+    assert len(drive.drain()) == 1
+    intruder.send(CMD_ID, _cmd(1, 5.0))  # forged, counter 1: the node refuses it
+    (forged,) = drive.drain()
+    drive.unuse(forged)
+    ctrl.send_frame("voltage_cmd", voltage_v=1.1, flags=P.VoltageFlags.ENABLE)  # genuine, counter 1
+    ctrl.send_frame("voltage_cmd", voltage_v=1.2, flags=P.VoltageFlags.ENABLE)  # counter 2
+    assert [d["voltage_v"] for d in drive.drain()] == [1.1, 1.2]
+    assert drive.stats.counter_reused == 1 and drive.stats.counter_repeats == 0
+    # a refused frame that was the only one with its counter (late, not forged): nothing reused
+    ctrl.send_frame("voltage_cmd", voltage_v=1.3, flags=P.VoltageFlags.ENABLE)
+    (late,) = drive.drain()
+    drive.unuse(late)
+    ctrl.send_frame("voltage_cmd", voltage_v=1.4, flags=P.VoltageFlags.ENABLE)
+    assert [d["voltage_v"] for d in drive.drain()] == [1.4] and drive.stats.counter_reused == 1
+
+
 def test_a_replayed_command_is_rejected_as_out_of_sequence(trio):
     ctrl, drive, intruder = trio
     sent = []

@@ -43,6 +43,9 @@ def test_a_clean_run_is_ok_with_no_reason():
     ("nodes.controller.link", {"crc_errors": 3}, "controller rejected 3 frame(s): crc errors"),
     ("nodes.controller.link", {"counter_repeats": 2}, "counter repeats"),
     ("records_dropped", 5, "5 log record(s) lost"),
+    ("nodes.controller.link", {"stale_samples": 101}, "refused 101 position(s) as more than a period late"),
+    ("nodes.controller.link", {"stale_samples": 1, "counter_reused": 1}, "a second sender"),
+    ("nodes.drive.link", {"counter_reused": 2}, "the drive took 2 frame(s) with the counter of a frame it had"),
     ("timing.overrun_pct", 2.5, "2.50 % of the deadlines skipped"),
     ("nodes.controller.predicted_steps", 500, "482 step(s) on an uncorrected prediction"),
     ("nodes.drive.refused_requests", 1, "state request(s) the drive refused"),
@@ -53,6 +56,13 @@ def test_every_departure_from_a_clean_run_degrades_it_and_is_named(path, value, 
     v = judge(changed(path, value))
     assert v["outcome"] == "degraded"
     assert any(words in r for r in v["reasons"]), v["reasons"]
+
+
+def test_a_few_positions_more_than_a_period_late_are_the_hosts_not_a_departure():
+    """1 of 10001 positions two periods late (seen in every 10 s session on this 2-core VM)
+    is within the share a starved link is allowed; with a frame that reused its counter it is not."""
+    assert judge(changed("nodes.controller.link", {"stale_samples": 100}))["outcome"] == "ok"
+    assert judge(changed("nodes.controller.link", {"stale_samples": 1, "counter_reused": 1}))["outcome"] == "degraded"
 
 
 def test_a_supervisor_that_went_safe_makes_the_run_safe_whatever_else():

@@ -10,7 +10,9 @@ run, and each departure is named with its count. The rules, strictest first:
 * `safe`: a supervisor went SAFE (the controller's history, or the drive's: watchdog trips,
   faults of its own).
 * `degraded`: it ran to its end, but not cleanly: frames rejected by either node (by kind),
-  frames lost (alive-counter gaps), log records lost, more than `OVERRUN_PCT_MAX` % of the
+  a second sender's frame refused (`counter_reused`), frames lost (alive-counter gaps), more
+  than `LATE_SAMPLES_PCT_MAX` % of the positions refused as more than a period late, log
+  records lost, more than `OVERRUN_PCT_MAX` % of the
   deadlines skipped, more than `UNCORRECTED_PCT_MAX` % of the steps on a prediction that no late
   position corrected (a starved link), lockstep commands that answered no current position (a
   second sender), state requests the drive refused, faults injected on purpose.
@@ -31,10 +33,17 @@ OVERRUN_PCT_MAX = 1.0
 UNCORRECTED_PCT_MAX = 1.0
 """more steps than this share on an uncorrected prediction is a starved link"""
 REJECT_KINDS = ("crc_errors", "bad_length", "unknown_id", "out_of_range", "counter_repeats", "wrong_sequence",
-                "mac_failures", "bus_errors", "stale_samples", "implausible", "conflicting_commands", "stale_syncs")
+                "mac_failures", "bus_errors", "implausible", "conflicting_commands", "stale_syncs")
 """the counters of frames not used: the Link's (firmware_py.bus.link.LinkStats), the controller's
-(firmware_py.measurement: stale_samples, implausible) and the drive's (plant_sim.drive_guard:
-implausible, conflicting_commands, stale_syncs); a node's summary has those it keeps under `link`"""
+(firmware_py.measurement: implausible) and the drive's (plant_sim.drive_guard: implausible,
+conflicting_commands, stale_syncs); a node's summary has those it keeps under `link`"""
+LATE_SAMPLES_PCT_MAX = UNCORRECTED_PCT_MAX
+"""more positions than this share of the steps refused as too late (`stale_samples`: a sample
+count of neither this window nor the last, i.e. more than a period late) is a starved drive. A
+forgery is not hidden in that share: a forged position with the next counter and a wrong sample
+count is refused as stale too, but then the genuine frame with the same counter comes and is
+counted as `counter_reused` (firmware_py.bus.link), which has no tolerance, while a late frame
+is the only one with its counter"""
 
 
 def _link(summary: dict | None) -> dict:
@@ -93,6 +102,10 @@ def judge(rep: dict[str, Any]) -> dict[str, Any]:
             n = count(f"{node}.{kind}", link.get(kind))
             if n:
                 degraded.append(f"the {node} rejected {n} frame(s): {kind.replace('_', ' ')}")
+        n = count(f"{node}.second_sender", link.get("counter_reused"))
+        if n:
+            degraded.append(f"the {node} took {n} frame(s) with the counter of a frame it had refused: a second "
+                            "sender (the refused frame a forgery or replay)")
         n = count(f"{node}.frames_lost", link.get("counter_jumps"))
         if n:
             degraded.append(f"the {node} missed {n} frame(s) (alive-counter gaps)")
@@ -105,6 +118,11 @@ def judge(rep: dict[str, Any]) -> dict[str, Any]:
         count("deadlines_skipped", timing.get("overruns"))
         degraded.append(f"{pct:.2f} % of the deadlines skipped (a starved loop: > {OVERRUN_PCT_MAX:g} %)")
     steps = int(ctrl.get("steps") or 0)
+    late = int(_link(ctrl).get("stale_samples") or 0)
+    if late and (not steps or 100.0 * late / steps > LATE_SAMPLES_PCT_MAX):
+        count("controller.stale_samples", late)
+        degraded.append(f"the controller refused {late} position(s) as more than a period late "
+                        f"({100.0 * late / max(steps, 1):.2f} % of {steps} steps: a starved drive)")
     uncorrected = int(ctrl.get("predicted_steps") or 0) - int(ctrl.get("late_corrected") or 0)
     if steps and 100.0 * uncorrected / steps > UNCORRECTED_PCT_MAX:
         count("uncorrected_predictions", uncorrected)

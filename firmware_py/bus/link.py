@@ -57,6 +57,8 @@ class LinkStats:
     resyncs: int = 0  # the receiver took a new sequence after a break (RESYNC_AFTER in a row)
     mac_failures: int = 0  # rejected: authenticated frame whose MAC does not verify, or without one
     bus_errors: int = 0  # recv raised (e.g. an undecodable datagram) or error frames
+    counter_reused: int = 0  # taken: other bytes with the counter of a frame the node refused (`unuse`),
+    # so two senders used that counter and the refused frame was the other sender's (a forgery or replay)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -236,6 +238,7 @@ class Link:
             if self._unused:
                 if step == REPEATED and self._unused.get(aid) == d.counter:
                     step = 1  # the frame the node did not use had this counter: this one replaces it
+                    st.counter_reused += 1
                 self._unused.pop(aid, None)
         if step <= 0:
             if step == REPEATED:
