@@ -50,11 +50,13 @@ class Context:
     """of the clean reference and the loss sessions (compared with it)"""
     long: bool
     fuzz_files: int
+    cores: str = "auto"
+    """`dsmc hil --cores` of the sessions the cases compare (the clean reference, loss, junk, attacks)"""
     _clean: HilRun | None = None
 
     def session(self, name: str, inject: str | None = None, duration_s: float | None = None,
                 extra: tuple[str, ...] = ()) -> HilRun:
-        args = (*extra, "--inject", inject) if inject else extra
+        args = ("--cores", self.cores, *extra, *(("--inject", inject) if inject else ()))
         return run_hil(self.out / name, duration_s or self.duration_s, args)
 
     @property

@@ -44,6 +44,9 @@ class FaultsOptions:
     fuzz_files: int | None = param(None, help="mutated gain files", ge=1, le=100000,
                                    default_text="200, or 1000 with --long")
     cooldown_s: float = param(2.0, help="idle between sessions (the host's CPU credit)", unit="s", ge=0, le=600)
+    cores: str = param("auto", help="dsmc hil --cores of the sessions the cases compare (docs/faults.md: on a "
+                       "quiet 2-CPU host split gives the clean 50 s reference its ok)", kind="str",
+                       choices=("auto", "split", "shared"))
 
 
 def table(rows: list[tuple[str, str, Row]]) -> str:
@@ -66,9 +69,10 @@ def run(args: argparse.Namespace) -> int:
     wanted = {n.strip() for n in opts.only.split(",")} if opts.only else set(NAMES)
     duration = opts.duration_s
     ctx = Context(out, duration, 50.0 if opts.long else duration, opts.long,
-                  opts.fuzz_files or (1000 if opts.long else 200))
+                  opts.fuzz_files or (1000 if opts.long else 200), opts.cores)
     rows: list[tuple[str, str, Row]] = []
-    record: dict = {"duration_s": duration, "loss_duration_s": ctx.loss_duration_s, "long": opts.long, "cases": {}}
+    record: dict = {"duration_s": duration, "loss_duration_s": ctx.loss_duration_s, "long": opts.long,
+                    "cores": opts.cores, "cases": {}}
     a = cpu_times()
     for i, case in enumerate(c for c in CASES if c.name in wanted):
         if i and opts.cooldown_s:
