@@ -162,11 +162,12 @@ def test_the_probe_observes_the_loop_the_node_runs():
 SMALL = ["--kernel-rounds", "30", "--loop-rates", "10000", "--loop-seconds", "0.6", "--loop-rounds", "1",
          "--loop-variants", "auto", "--generous-s", "2"]
 JUDGE_ONLY = ["--tolerance", "*=1000", "--tolerance", "kernel.*/*.step_per_calibration=0.5",
-              "--tolerance", "loop.10000.firmware.exec_floor_us=0.5"]
+              "--tolerance", "loop.10000.firmware.exec_floor_us=0.6"]
 """the figures each planted regression must move, judged; every other ratio figure passes (the
 committed tolerances are for the full-length suites; this test runs them short). The tick's
-undisturbed cost at 10 kHz (`exec_floor_us`): ~18 us +-2 % between sessions here, where the p50
-moves 20-50 %; the 20 us busy wait makes it ~38 us"""
+undisturbed cost at 10 kHz (`exec_floor_us`, named exactly: judged although the loop does not
+hold 10 kHz, against a baseline of the same minute): ~18-25 us between sessions here, where the
+p50 moves 20-50 %; the 20 us busy wait makes it ~38 us (2x)"""
 
 
 def dsmc_bench(args: list[str], plant_spec: str = "") -> subprocess.CompletedProcess:
@@ -191,7 +192,17 @@ def test_bench_check_passes_the_unmodified_code_and_names_each_planted_regressio
     assert set(doc["kernel"]["aem-dsmc/sign"]["step_ns"]) == {"p50", "p99", "p999", "max", "mean", "n"}
     assert set(doc["loop"]["10000"]) >= {"firmware", "spin_python", "spin_c"}
 
-    same = dsmc_bench(["--check", baseline, *JUDGE_ONLY, "--out", str(tmp_path / "same")])
+    # the unmodified code against a baseline taken moments before passes; a host that slowed
+    # for the whole minute of the check's three attempts (fresh-ci saw the 10 kHz floor 24.5 ->
+    # 37.9 us with the calibration 1.37x slower) is met by taking the baseline again, twice at most
+    for attempt in range(3):
+        if attempt:
+            r = dsmc_bench(["--only", "kernel,loop", *SMALL, "--out", str(base)])
+            assert r.returncode == 0, r.stderr[-2000:]
+        same = dsmc_bench(["--check", baseline, *JUDGE_ONLY, "--out", str(tmp_path / "same")])
+        assert same.returncode in (0, 1), same.stderr[-2000:]
+        if same.returncode == 0:
+            break
     assert same.returncode == 0, same.stdout[-3000:]
     assert json.loads((tmp_path / "same" / "check.json").read_text())["passed"] is True
 
@@ -312,19 +323,28 @@ def _loop_run(floor_us, overrun_pct):
             "loop": {"2000": {"firmware": {"exec_floor_us": floor_us, "overrun_pct": overrun_pct}}}}
 
 
-def test_tick_work_is_judged_only_where_the_loop_held_its_rate_in_both_runs():
+def test_tick_work_is_judged_only_where_the_baseline_held_its_rate_and_lateness_where_both_did():
     """A quiet host's 2 kHz loop that holds its rate idles before each tick and pays 65-69 us
-    for it; a loaded one that skips 43 % runs its ticks back to back for 44 us: not a regression."""
+    for it; a loaded one that skips 43 % runs its ticks back to back for 44 us: against such a
+    baseline the tick's work is not judged. Against a baseline that held it, it is, whatever the
+    run: a tick made much slower loses the rate, and must not escape the check by that."""
     from tools.timing.check import compare
 
     key = "loop.2000.firmware.exec_floor_us"
     loaded, quiet, slower = _loop_run(44.0, 43.0), _loop_run(67.0, 0.2), _loop_run(100.0, 0.5)
     res = compare(loaded, quiet, ["loop"], {key: 0.3}, [])
     assert res["passed"] and res["noise"]["unjudged"][key].startswith("baseline: the 2000 Hz loop skipped 43 %")
-    res = compare(quiet, loaded, ["loop"], {key: 0.3}, [])
-    assert res["passed"] and res["noise"]["unjudged"][key].startswith("now: the 2000 Hz loop skipped 43 %")
-    # both held: judged, and a tick 50 % slower is a regression
+    res = compare(quiet, loaded, ["loop"], {key: 0.3}, [])          # back to back: cheaper, judged
+    assert res["passed"] and key not in res["noise"]["unjudged"] and res["noise"]["largest_ratios"][key] < 1
     assert [r["key"] for r in compare(quiet, slower, ["loop"], {key: 0.3}, [])["regressions"]] == [key]
+    assert [r["key"] for r in compare(quiet, _loop_run(967.0, 80.0), ["loop"], {key: 0.3}, [])["regressions"]] == [key]
+    # lateness: both runs must have held the rate
+    late = "loop.2000.firmware.lateness_us.p99"
+    q, l = _loop_run(67.0, 0.2), _loop_run(44.0, 43.0)
+    q["loop"]["2000"]["firmware"]["lateness_us"] = {"p99": 20.0}
+    l["loop"]["2000"]["firmware"]["lateness_us"] = {"p99": 900.0}
+    res = compare(q, l, ["loop"], {late: 0.3}, [])
+    assert res["passed"] and res["noise"]["unjudged"][late].startswith("now: the 2000 Hz loop skipped 43 %")
     # a --tolerance naming the key exactly judges it anyway (a baseline taken moments before)
     assert [r["key"] for r in compare(loaded, _loop_run(70.0, 43.0), ["loop"], {}, [(key, 0.3)])["regressions"]] == [key]
     assert compare(loaded, _loop_run(70.0, 43.0), ["loop"], {}, [("loop.*", 0.3)])["passed"]

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.timing.schema import SCHEMA, compared, held_problem
+from tools.timing.schema import SCHEMA, compared, flatten, held_problem
 
 MARGIN = 1.5
 FLOOR = 0.05
@@ -143,7 +143,7 @@ def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
                 regressions.append({"key": key, "baseline": bval, "now": nval, "ratio": None, "tolerance": 0})
             continue
         tol = tolerance_for(key, derived, given)
-        unheld = _unheld(key, base, now) if fig.held and all(pat != key for pat, _ in given) else None
+        unheld = _unheld(key, base, now, fig.held) if fig.held and all(pat != key for pat, _ in given) else None
         if unheld:
             unjudged[key] = unheld
             continue
@@ -186,9 +186,10 @@ def _common_suite(key: str, docs) -> str:
     return suite if all(suite in d.get("calibration", {}).get("by_suite", {}) for d in docs) else ""
 
 
-def _unheld(key: str, base: dict, now: dict) -> str | None:
-    """Why a `held` figure is not judged (its rate not held in one of the runs), or None."""
-    for name, doc in (("baseline", base), ("now", now)):
+def _unheld(key: str, base: dict, now: dict, held: str) -> str | None:
+    """Why a `held` figure is not judged (its rate not held in the baseline, or with
+    held="both" in either run), or None."""
+    for name, doc in (("baseline", base), ("now", now))[: 2 if held == "both" else 1]:
         why = held_problem(doc, key)
         if why:
             return f"{name}: {why}: a tick's work and lateness at a rate the loop does not hold are the host's"
@@ -265,12 +266,27 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
         pool = held if 2 * len(held) >= len(pairs) else pairs
         norm = [f[key][1] / calibration_of(r, fig.norm, suite) for f, r in pool]
         _set(doc, key, round(float(np.median(norm)) * calibration_of(doc, fig.norm, suite), 6))
+    for key in (k for k in flatten(runs[0]) if fnmatch.fnmatchcase(k, "loop.*.firmware.overrun_pct")):
+        # what `held` is judged by (info, so not merged above): the same runs' median as the held figures'
+        runs_with = [r for r in runs if isinstance(_get(r, key), (int, float))]
+        held_runs = [r for r in runs_with if not held_problem(r, key)]
+        pool = held_runs if 2 * len(held_runs) >= len(runs_with) else runs_with
+        if pool:
+            _set(doc, key, round(float(np.median([_get(r, key) for r in pool])), 6))
     doc["counts_varied"] = varied
     doc["merged_from"] = [{"file": n, "created_unix_s": r.get("created_unix_s"),
                            **{k: r.get("machine", {}).get(k) for k in ("steal_pct", "loadavg_1min")}}
                           for n, r in zip(names, runs)]
     doc["config"]["suites"] = suites
     return doc
+
+
+def _get(doc: dict, key: str) -> object:
+    """A flattened key's value in a nested doc, or None."""
+    node: object = doc
+    for p in key.split("."):
+        node = node.get(p) if isinstance(node, dict) else None
+    return node
 
 
 def _set(doc: dict, key: str, value: float) -> None:

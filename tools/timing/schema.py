@@ -12,12 +12,18 @@ A figure's key is its path in bench.json joined by dots, e.g. `kernel.aem-dsmc/s
     info     recorded, not compared (the context of a run: references, configuration, tails
              too noisy on this machine to judge; README says which and why)
 
-A figure marked `held` (the firmware loop's tick work, lateness and overruns at a rate) is
-judged only where the loop held that rate in both runs (`held_problem`): on this VM a tick
-costs 2-3x more when the loop idles before it than when it runs late, back to back (10 kHz:
-an undisturbed tick 21.6 us in a loaded sitting whose loop skipped 69 % of its deadlines,
-34-43 us in a quiet one that skipped 26-42 %), so at a rate the loop does not hold the figure
-measures the host's regime, not the code.
+A figure marked `held` is judged only where the loop held its rate (`held_problem`): on this
+VM a tick costs 2-3x more when the loop idles before it than when it runs late, back to back
+(10 kHz: an undisturbed tick 21.6 us in a loaded sitting whose loop skipped 69 % of its
+deadlines, 34-43 us in a quiet one that skipped 26-42 %), so at a rate the loop does not hold
+the figure measures the host's regime, not the code. `held="baseline"` (the tick's work): the
+baseline must have held it; a run that then does not is still judged, since its ticks, back to
+back, can only be cheaper unless the code is slower (a tick made 900 us slower at 1 kHz loses
+the rate and must not escape the check that way). `held="both"` (lateness): both runs must have
+held it, a loaded host's lateness being the host's. The skipped share itself
+(`overrun_pct`) is recorded, not judged: where the loop holds its rate it is a handful of
+deadlines (0-0.3 % of 2000-4000), too few for a ratio; overruns are counted exactly at the
+generous rate instead.
 """
 from __future__ import annotations
 
@@ -44,7 +50,7 @@ class Figure:
     unit: str
     norm: str = "none"  # the calibration workload it is divided by: numpy | python | none
     doc: str = ""
-    held: bool = False  # judged only where the loop held the figure's rate in both runs (module doc)
+    held: str = ""  # "baseline" | "both": judged only where the loop held the figure's rate in them (module doc)
 
 
 FIGURES: tuple[Figure, ...] = (
@@ -60,16 +66,17 @@ FIGURES: tuple[Figure, ...] = (
     Figure("loop.*.firmware.without.*", "info", "", doc="the RT ablation: context"),
     Figure("loop.*.firmware.exec_us.p50", "lower", "us", "python", "the tick's work (the sync window excluded): the "
            "typical tick pays for the host's slow phases as the calibration taken while the loop suite ran does (14 "
-           "runs at 1 kHz: P90/P10 61 % raw, 40 % over it)", held=True),
-    Figure("loop.*.firmware.exec_us.p99", "lower", "us", "python", "the tick's work, tail", held=True),
+           "runs at 1 kHz: P90/P10 61 % raw, 40 % over it)", held="baseline"),
+    Figure("loop.*.firmware.exec_us.p99", "lower", "us", "python", "the tick's work, tail: a run that loses its rate "
+           "has its stalls in it, so both runs must have held it", held="both"),
     Figure("loop.*.firmware.exec_floor_us", "lower", "us", doc="the work of a tick with a step, 5th percentile: its "
            "cost undisturbed, which a slow phase of the host hardly moves (14 runs at 1 kHz: P90/P10 27 % raw, 41 % "
-           "over the calibration): not normalised", held=True),
+           "over the calibration): not normalised", held="baseline"),
     Figure("loop.*.firmware.lateness_us.p50", "lower", "us", doc="wake-up lateness (scheduling: not normalised)",
-           held=True),
-    Figure("loop.*.firmware.lateness_us.p99", "lower", "us", held=True),
-    Figure("loop.*.firmware.lateness_us.p999", "lower", "us", held=True),
-    Figure("loop.*.firmware.overrun_pct", "lower", "%", held=True),
+           held="both"),
+    Figure("loop.*.firmware.lateness_us.p99", "lower", "us", held="both"),
+    Figure("loop.*.firmware.lateness_us.p999", "lower", "us", held="both"),
+    Figure("loop.*.firmware.overrun_pct", "info", "%", doc="deadlines skipped: what `held` is judged by (module doc)"),
     Figure("loop.200.firmware.overruns_own", "count", "deadlines", doc="overruns of the loop's own making at 200 Hz"),
     Figure("loop.200.firmware.overruns", "info", "deadlines", doc="all overruns at 200 Hz (the host's too)"),
     Figure("loop.200.firmware.gc_collections", "count", "collections", doc="gc collections inside the loop"),
