@@ -234,8 +234,8 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
     """One baseline from several runs: every compared figure the median of the runs' own
     (value / calibration), times the runs' median calibration (each the one compare divides
     it by: the calibration taken while its suite ran, where every run has one); a count the
-    smallest of the runs' (the host can only add overruns; `counts_varied` names any that differed); the rest
-    from the first run."""
+    smallest of the runs' (the host can only add overruns; `counts_varied` names any that
+    differed); the rest from the first run."""
     suites = sorted(set.intersection(*(set(r.get("config", {}).get("suites", [])) for r in runs)))
     doc = json.loads(json.dumps(runs[0]))
     norms = ("python", "numpy")
@@ -261,18 +261,14 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
             _set(doc, key, min(vals))
             continue
         suite = _common_suite(key, runs)
-        pairs = list(zip(figs, runs))
-        held = [(f, r) for f, r in pairs if not held_problem(r, key)] if fig.held else pairs
-        pool = held if 2 * len(held) >= len(pairs) else pairs
-        norm = [f[key][1] / calibration_of(r, fig.norm, suite) for f, r in pool]
+        pool = _held_pool(runs, key) if fig.held else runs
+        norm = [figs[runs.index(r)][key][1] / calibration_of(r, fig.norm, suite) for r in pool]
         _set(doc, key, round(float(np.median(norm)) * calibration_of(doc, fig.norm, suite), 6))
     for key in (k for k in flatten(runs[0]) if fnmatch.fnmatchcase(k, "loop.*.firmware.overrun_pct")):
         # what `held` is judged by (info, so not merged above): the same runs' median as the held figures'
-        runs_with = [r for r in runs if isinstance(_get(r, key), (int, float))]
-        held_runs = [r for r in runs_with if not held_problem(r, key)]
-        pool = held_runs if 2 * len(held_runs) >= len(runs_with) else runs_with
+        pool = _held_pool([r for r in runs if isinstance(flatten(r).get(key), (int, float))], key)
         if pool:
-            _set(doc, key, round(float(np.median([_get(r, key) for r in pool])), 6))
+            _set(doc, key, round(float(np.median([flatten(r)[key] for r in pool])), 6))
     doc["counts_varied"] = varied
     doc["merged_from"] = [{"file": n, "created_unix_s": r.get("created_unix_s"),
                            **{k: r.get("machine", {}).get(k) for k in ("steal_pct", "loadavg_1min")}}
@@ -281,12 +277,11 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
     return doc
 
 
-def _get(doc: dict, key: str) -> object:
-    """A flattened key's value in a nested doc, or None."""
-    node: object = doc
-    for p in key.split("."):
-        node = node.get(p) if isinstance(node, dict) else None
-    return node
+def _held_pool(runs: list[dict], key: str) -> list[dict]:
+    """The runs a `held` figure's baseline is the median of: those whose loop held its rate, if
+    at least half did, else all (the baseline then does not hold it either)."""
+    held = [r for r in runs if not held_problem(r, key)]
+    return held if 2 * len(held) >= len(runs) else runs
 
 
 def _set(doc: dict, key: str, value: float) -> None:
