@@ -177,7 +177,7 @@ def test_realtime_session_on_vcan0_completes_and_reports_its_timing(tmp_path, re
     # ran away, positions beyond the rig's physics (implausible: a 2-core host loaded by two more
     # guests did that once, 98 % of the steps on a prediction); never anything else about the bus
     # or the frames (no CRC, length, id, counter or MAC reject, no frame lost)
-    of_the_guest = ("deadlines skipped", "uncorrected", "stale samples", "stale syncs", "implausible")
+    of_the_guest = ("deadlines skipped", "uncorrected", "more than a period late", "stale syncs", "implausible")
     other = [r for r in rep["outcome_reasons"] if not any(w in r for w in of_the_guest)]
     assert rep["outcome"] in ("ok", "degraded") and not other, rep["outcome_reasons"]
     assert rc == EXIT_CODES[rep["outcome"]]
