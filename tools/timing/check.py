@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.timing.schema import SCHEMA, compared, flatten, held_problem
+from tools.timing.schema import HELD_BY, SCHEMA, compared, flatten, held_problem
 
 MARGIN = 1.5
 FLOOR = 0.05
@@ -262,9 +262,10 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
             continue
         suite = _common_suite(key, runs)
         pool = _held_pool(runs, key) if fig.held else runs
-        norm = [figs[runs.index(r)][key][1] / calibration_of(r, fig.norm, suite) for r in pool]
+        value_of = {id(r): f[key][1] for r, f in zip(runs, figs)}
+        norm = [value_of[id(r)] / calibration_of(r, fig.norm, suite) for r in pool]
         _set(doc, key, round(float(np.median(norm)) * calibration_of(doc, fig.norm, suite), 6))
-    for key in (k for k in flatten(runs[0]) if fnmatch.fnmatchcase(k, "loop.*.firmware.overrun_pct")):
+    for key in (k for k in flatten(runs[0]) if fnmatch.fnmatchcase(k, HELD_BY)):
         # what `held` is judged by (info, so not merged above): the same runs' median as the held figures'
         pool = _held_pool([r for r in runs if isinstance(flatten(r).get(key), (int, float))], key)
         if pool:

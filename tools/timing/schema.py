@@ -42,6 +42,9 @@ HELD_OVERRUN_PCT = OVERRUN_PCT_MAX
 """a loop holds its rate when it skips at most this share of its deadlines (%): the share a
 HIL session's verdict calls a starved loop beyond"""
 
+HELD_BY = "loop.*.firmware.overrun_pct"
+"""the figure `held` goes by, `*` the rate (an info figure: merged as the held figures are)"""
+
 
 @dataclass(frozen=True)
 class Figure:
@@ -76,7 +79,7 @@ FIGURES: tuple[Figure, ...] = (
            held="both"),
     Figure("loop.*.firmware.lateness_us.p99", "lower", "us", held="both"),
     Figure("loop.*.firmware.lateness_us.p999", "lower", "us", held="both"),
-    Figure("loop.*.firmware.overrun_pct", "info", "%", doc="deadlines skipped: what `held` is judged by (module doc)"),
+    Figure(HELD_BY, "info", "%", doc="deadlines skipped: what `held` is judged by (module doc)"),
     Figure("loop.200.firmware.overruns_own", "count", "deadlines", doc="overruns of the loop's own making at 200 Hz"),
     Figure("loop.200.firmware.overruns", "info", "deadlines", doc="all overruns at 200 Hz (the host's too)"),
     Figure("loop.200.firmware.gc_collections", "count", "collections", doc="gc collections inside the loop"),
@@ -136,13 +139,22 @@ def compared(doc: dict, suites: list[str]) -> dict[str, tuple[Figure, float]]:
     return out
 
 
+def held_by_key(key: str) -> str:
+    """The HELD_BY key of a `held` figure's rate (`loop.<rate>. ...`)."""
+    return HELD_BY.replace("*", key.split(".")[1], 1)
+
+
 def held_problem(doc: dict, key: str) -> str | None:
     """Why the loop of a `held` figure's rate did not hold it in the run `doc` (it skipped more
     than HELD_OVERRUN_PCT % of its deadlines, or has no overrun figure), or None."""
+    by = held_by_key(key)
     rate = key.split(".")[1]
-    pct = doc.get("loop", {}).get(rate, {}).get("firmware", {}).get("overrun_pct")
+    node: object = doc
+    for part in by.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    pct = node
     if not isinstance(pct, (int, float)) or isinstance(pct, bool):
-        return f"no loop.{rate}.firmware.overrun_pct"
+        return f"no {by}"
     if pct > HELD_OVERRUN_PCT:
         return f"the {rate} Hz loop skipped {pct:.3g} % of its deadlines (held: <= {HELD_OVERRUN_PCT:g} %)"
     return None
