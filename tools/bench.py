@@ -188,9 +188,29 @@ def measure(cfg: dict, out: Path) -> dict:
     return doc
 
 
+def ratio_lines(doc: dict) -> list[str]:
+    """The firmware loop's lateness over each bare loop's, per rate, with the interval over the
+    turns where there were enough of them (tools/timing/ratios.py)."""
+    out = []
+    loop = doc.get("loop") if isinstance(doc.get("loop"), dict) else {}
+    for rate, per in loop.items():
+        fw = per.get("firmware") if isinstance(per, dict) else None
+        for ref in ("spin_python", "spin_c"):
+            r = (fw or {}).get(f"lateness_ratio_to_{ref}")
+            if not isinstance(r, dict) or r.get("p99") is None:
+                continue
+            ci = r.get("ci95") or {}
+            parts = [f"{name} {r[q]:.3g}" + (f" (95 % {ci[q][0]:.3g}-{ci[q][1]:.3g})" if q in ci else "")
+                     for q, name in (("p99", "p99"), ("p999", "p99.9")) if r.get(q) is not None]
+            out.append(f"loop.{rate} firmware lateness over {ref}, {r['rounds']} turns: {', '.join(parts)}")
+    return out
+
+
 def _print_figures(doc: dict) -> None:
     for key, (fig, v) in schema.compared(doc, doc["config"]["suites"]).items():
         print(f"  {key:60s} {v:>14.4g} {fig.unit}")
+    for line in ratio_lines(doc):
+        print("  " + line)
     m = doc["machine"]
     print(f"  machine: {m['cpu_model']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, "
           f"kernel {m['kernel']}; steal {m.get('steal_pct')} %, load {m.get('loadavg_1min_start')} -> "

@@ -7,7 +7,8 @@ Firmware: the real node (`probe.py` around `python -m firmware_py`) against the 
 Spin loops: `spin.py`, the node's spin margin and RT measures for the rate. Every (rate,
 variant) runs its three loops back to back, in an order that rotates, for `seconds / rounds`
 each, `rounds` times: a slow phase of the host hits the three alike. Percentiles are over all
-ticks of all rounds (`logs.stats.timing_summary`, the node's own definition).
+ticks of all rounds (`logs.stats.timing_summary`, the node's own definition); the firmware's
+over each bare loop's with a 95 % interval over the rounds (`ratios.py`).
 
 The generous rate (200 Hz) is for the counts a check compares exactly: one session of the
 firmware loop with tracemalloc read at its ticks N and 2N (memory kept per tick), its gc
@@ -31,6 +32,7 @@ from firmware_py.logs.stats import timing_summary
 from firmware_py.rt.sched import MEASURES
 from tools.timing.calibration import Calibration
 from tools.timing.native import Native
+from tools.timing.ratios import lateness_ratio
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 PAPER_GAINS = ROOT / "gains" / "paper-aem-dsmc-1000hz.json"
@@ -186,26 +188,26 @@ def run(out: Path, calibration: Calibration, native: Native | str, *, rates=RATE
                     if "error" in doc:
                         errors[(vname, loop)] = doc["error"]
                         continue
-                    rows.setdefault((vname, loop), []).append(doc["rows"])
+                    rows.setdefault((vname, loop), {})[rnd] = doc["rows"]
                     rt_of[(vname, loop)] = (doc.get("rt") or {}).get("granted", {})
         per_loop: dict = {}
         for loop in LOOPS:
-            fig = _figures(rows.get(("auto", loop), []), loop)
+            fig = _figures(list(rows.get(("auto", loop), {}).values()), loop)
             if ("auto", loop) in errors:
                 fig["error"] = errors[("auto", loop)]
             fig["rt_granted"] = sorted(rt_of.get(("auto", loop), {}))
             fig["without"] = {}
             for vname, _, _ in _variants(granted, variants)[1:]:
                 key = "all" if vname == "off" else vname.removeprefix("without_")
-                v = _figures(rows.get((vname, loop), []), loop)
+                v = _figures(list(rows.get((vname, loop), {}).values()), loop)
                 if (vname, loop) in errors:
                     v["error"] = errors[(vname, loop)]
                 fig["without"][key] = v
             per_loop[loop] = fig
-        fw, py = per_loop["firmware"]["lateness_us"], per_loop["spin_python"]["lateness_us"]
-        if fw and py and fw.get("n") and py.get("n"):
-            per_loop["firmware"]["lateness_ratio_to_spin_python"] = {
-                q: (round(fw[q] / py[q], 3) if py[q] else None) for q in ("p50", "p99", "p999")}
+        lateness = {loop: {r: a["lateness_ns"] for r, a in rows.get(("auto", loop), {}).items()} for loop in LOOPS}
+        for ref in LOOPS[1:]:
+            if lateness["firmware"] and lateness[ref]:
+                per_loop["firmware"][f"lateness_ratio_to_{ref}"] = lateness_ratio(lateness["firmware"], lateness[ref])
         per_loop["spin_us"], per_loop["phase_us"] = spin_us, phase_us
         res[f"{rate:g}"] = per_loop
     res[f"{GENEROUS_HZ:g}"] = {"firmware": generous_counts(folder, work, generous_s, plant=plant)}

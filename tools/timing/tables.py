@@ -48,7 +48,7 @@ def kernel_table(runs: list[dict]) -> str:
 
 def loop_table(runs: list[dict], names: list[str]) -> str:
     """Per run and rate: lateness p50 / p99 / p99.9 and overruns of the three loops, the tick's work."""
-    out = ["| run | rate | firmware lateness p50 / p99 / p99.9 us, overruns % | spin_python | spin_c | firmware exec p50 us | p99 / p99.9 firmware over spin_python |",
+    out = ["| run | rate | firmware lateness p50 / p99 / p99.9 us, overruns % | spin_python | spin_c | firmware exec p50 us | p99 / p99.9 firmware over spin_python (95 % interval over the turns) |",
            "|---|---|---|---|---|---|---|"]
     for n, r in zip(names, runs):
         lp = r.get("loop", {})
@@ -61,6 +61,9 @@ def loop_table(runs: list[dict], names: list[str]) -> str:
                              f"{_fmt(f.get('overrun_pct'), 2)}")
             fw = lp[rate].get("firmware", {})
             ratio = fw.get("lateness_ratio_to_spin_python") or {}
+            ci = ratio.get("ci95") or {}
+            shown = [_fmt(ratio.get(q)) + (f" ({_fmt(ci[q][0])}-{_fmt(ci[q][1])})" if q in ci else "")
+                     for q in ("p99", "p999")]
             out.append(f"| {n} | {rate} | {' | '.join(cells)} | {_fmt((fw.get('exec_us') or {}).get('p50'))} | "
-                       f"{_fmt(ratio.get('p99'))} / {_fmt(ratio.get('p999'))} |")
+                       f"{shown[0]} / {shown[1]} |")
     return "\n".join(out)

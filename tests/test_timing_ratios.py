@@ -1,0 +1,72 @@
+"""The firmware-over-bare-loop lateness ratio and its interval over the interleaved turns
+(tools/timing/ratios.py): it must tell a loop really later than the bare one from a host that
+made one run's tail long, and say nothing where there are too few turns to resample."""
+import numpy as np
+
+from tools.timing.ratios import MIN_ROUNDS, lateness_ratio
+
+
+def _turns(rng, n, scale_us, rounds, stall_round=None):
+    """`rounds` turns of `n` ticks: exponential lateness, one turn with host stalls in it."""
+    out = {}
+    for r in range(rounds):
+        a = rng.exponential(scale_us * 1e3, n)
+        if r == stall_round:
+            a[: n // 20] += 900e3  # 5 % of the turn's ticks ~1 ms late: a slow phase of the host
+        out[r] = a
+    return out
+
+
+def test_same_loop_ratio_near_one_and_interval_contains_it():
+    rng = np.random.default_rng(1)
+    fw, ref = _turns(rng, 1000, 10, 20), _turns(rng, 1000, 10, 20)
+    r = lateness_ratio(fw, ref)
+    assert r["rounds"] == 20
+    for q in ("p50", "p99", "p999"):
+        lo, hi = r["ci95"][q]
+        assert lo <= 1.0 <= hi, (q, r)
+        assert 0.7 < r[q] < 1.4
+
+
+def test_a_loop_twice_as_late_is_told_apart():
+    rng = np.random.default_rng(2)
+    r = lateness_ratio(_turns(rng, 1000, 20, 20), _turns(rng, 1000, 10, 20))
+    assert r["ci95"]["p99"][0] > 1.5, r
+    assert 1.7 < r["p99"] < 2.3
+
+
+def test_one_stalled_turn_widens_the_interval_instead_of_deciding():
+    """The host stalls one turn of the bare loop: the point p99.9 ratio swings far below 1, and the
+    interval, over the turns, reaches from there to the no-stall value (the run cannot tell)."""
+    rng = np.random.default_rng(3)
+    fw, ref = _turns(rng, 1000, 10, 20), _turns(rng, 1000, 10, 20, stall_round=7)
+    r = lateness_ratio(fw, ref)
+    assert r["p999"] < 0.2
+    lo, hi = r["ci95"]["p999"]
+    assert lo < 0.2 and hi > 0.8, r
+
+
+def test_too_few_turns_no_interval_and_rounds_paired_by_index():
+    rng = np.random.default_rng(4)
+    fw, ref = _turns(rng, 500, 10, MIN_ROUNDS - 1), _turns(rng, 500, 10, MIN_ROUNDS - 1)
+    r = lateness_ratio(fw, ref)
+    assert r["ci95"] is None and r["p99"] is not None
+    del ref[3]  # that turn of the bare loop failed: only the turns both ran are compared
+    assert lateness_ratio(fw, ref)["rounds"] == MIN_ROUNDS - 2
+    assert lateness_ratio(fw, {})["p99"] is None
+
+
+def test_the_bench_prints_and_tables_the_interval():
+    from tools.bench import ratio_lines
+    from tools.timing.tables import loop_table
+
+    rng = np.random.default_rng(5)
+    r = lateness_ratio(_turns(rng, 500, 10, 12), _turns(rng, 500, 10, 12))
+    fw = {"lateness_us": {"p50": 0.03, "p99": 40.0, "p999": 300.0}, "overrun_pct": 0.1,
+          "exec_us": {"p50": 90.0}, "lateness_ratio_to_spin_python": r}
+    doc = {"loop": {"1000": {"firmware": fw, "spin_python": {}, "spin_c": {}}, "200": {"firmware": {}}}}
+    (line,) = ratio_lines(doc)
+    lo, hi = r["ci95"]["p99"]
+    assert line.startswith("loop.1000 firmware lateness over spin_python, 12 turns: p99 ")
+    assert f"(95 % {lo:.3g}-{hi:.3g})" in line
+    assert f"({lo:.3g}-{hi:.3g})" in loop_table([doc], ["run"])
