@@ -6,7 +6,7 @@ held and sent with the next SYNC, in one frame; docs/hil.md "Bus profiles").
 
 Real-time tick k, deadlines d_k = t0 + k h of `time.monotonic_ns`:
 
-    sleep to d_k - spin, drain (outside the tick), spin to d_k    lateness = wake - d_k
+    sleep to d_k - spin, drain (outside the tick; only with WARM_MIN_NS left), spin to d_k    lateness = wake - d_k
     send SYNC (sync_count = k mod 256)
     sync window: drain (--sync-wait block: sleep in select between drains) until this
     SYNC's position is in (sample_count = k mod 16) or d_k + phase passes
@@ -68,6 +68,11 @@ if TYPE_CHECKING:
 HEARTBEAT_HZ = 10
 STALL_EVENTS_MAX = 100
 """ticks woken more than 5 periods late are events (host stalls), up to this many"""
+WARM_MIN_NS = 100_000
+"""the drain before the spin (`warm`) runs only with this much of the margin left: it takes
+15 us at p50 and 64-71 us at p99 here (after a sleep the first socket calls are slow), so a
+sleep that overslept into the margin would be pushed past the deadline by it; the frames wait
+for the sync window's drain instead"""
 
 
 class ControlStep:
@@ -155,7 +160,7 @@ def run_realtime(node: Node) -> None:
     tick = 0
     while True:
         d = t0 + k * h
-        wake = sleep_until(d, spin, warm)
+        wake = sleep_until(d, spin, warm, WARM_MIN_NS)
         kk = k & 0xF
         send_sync(k)
         meas.expect(k)

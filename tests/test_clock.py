@@ -28,6 +28,18 @@ def test_sleep_until_a_past_deadline_neither_sleeps_nor_spins(monkeypatch):
     assert t >= d
 
 
+def test_the_wake_hook_runs_only_with_enough_of_the_margin_left():
+    """A sleep that overslept into the margin goes straight to the spin (loops.WARM_MIN_NS):
+    here the margin is 1 ms and the hook asks for more than is left (1 s), or for nothing."""
+    woke: list[int] = []
+    d = time.monotonic_ns() + 3_000_000
+    assert clock.sleep_until(d, 1_000_000, lambda: woke.append(1), wake_min_ns=1_000_000_000) >= d
+    assert woke == []
+    d = time.monotonic_ns() + 3_000_000
+    assert clock.sleep_until(d, 1_000_000, lambda: woke.append(1), wake_min_ns=0) >= d
+    assert woke == [1]
+
+
 def test_spin_baseline_returns_one_lateness_per_tick_and_never_negative():
     deadlines, lat = clock.measure_spin_baseline(2000.0, 400)
     assert lat.shape == deadlines.shape == (400,) and lat.dtype == np.int64

@@ -21,17 +21,19 @@ now_ns = time.monotonic_ns
 __all__ = ["now_ns", "sleep_until", "measure_spin_baseline"]
 
 
-def sleep_until(deadline_ns: int, spin_ns: int, on_wake=None) -> int:
+def sleep_until(deadline_ns: int, spin_ns: int, on_wake=None, wake_min_ns: int = 0) -> int:
     """Sleep until `spin_ns` before `deadline_ns`, then spin to it; returns the wake-up time
     (monotonic ns, >= deadline_ns). `spin_ns` 0 means sleep only (the wake-up is then as late
     as the OS makes it, and the deadline may have passed by more than the timer slack).
     `on_wake()`, if given, runs once when the sleep ends, before the spin (the node drains the
-    bus there: after a sleep the vCPU's first socket calls are slow on this VM)."""
+    bus there: after a sleep the vCPU's first socket calls are slow on this VM), and only if
+    the sleep left at least `wake_min_ns` before the deadline: a sleep that overslept into
+    the margin goes straight to the spin, so that the work before it cannot make it late."""
     clock = now_ns
     remaining = deadline_ns - spin_ns - clock()
     if remaining > 0:
         time.sleep(remaining * 1e-9)
-        if on_wake is not None:
+        if on_wake is not None and deadline_ns - clock() >= wake_min_ns:
             on_wake()
     t = clock()
     while t < deadline_ns:
