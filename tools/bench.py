@@ -195,8 +195,10 @@ def ratio_lines(doc: dict) -> list[str]:
     loop = doc.get("loop") if isinstance(doc.get("loop"), dict) else {}
     for rate, per in loop.items():
         fw = per.get("firmware") if isinstance(per, dict) else None
-        for ref in ("spin_python", "spin_c"):
-            r = (fw or {}).get(f"lateness_ratio_to_{ref}")
+        for name, r in (fw or {}).items():
+            if not name.startswith("lateness_ratio_to_"):
+                continue
+            ref = name.removeprefix("lateness_ratio_to_")
             if not isinstance(r, dict) or r.get("p99") is None:
                 continue
             ci = r.get("ci95") or {}

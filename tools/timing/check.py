@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.timing.schema import HELD_BY, SCHEMA, compared, flatten, held_problem
+from tools.timing.schema import HELD_BY, SCHEMA, compared, flatten, held_problem, value_at
 
 MARGIN = 1.5
 FLOOR = 0.05
@@ -261,15 +261,15 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
             _set(doc, key, min(vals))
             continue
         suite = _common_suite(key, runs)
-        pool = _held_pool(runs, key) if fig.held else runs
-        value_of = {id(r): f[key][1] for r, f in zip(runs, figs)}
-        norm = [value_of[id(r)] / calibration_of(r, fig.norm, suite) for r in pool]
+        pool = _held_pool(runs, key) if fig.held else range(len(runs))
+        norm = [figs[i][key][1] / calibration_of(runs[i], fig.norm, suite) for i in pool]
         _set(doc, key, round(float(np.median(norm)) * calibration_of(doc, fig.norm, suite), 6))
     for key in (k for k in flatten(runs[0]) if fnmatch.fnmatchcase(k, HELD_BY)):
         # what `held` is judged by (info, so not merged above): the same runs' median as the held figures'
-        pool = _held_pool([r for r in runs if isinstance(flatten(r).get(key), (int, float))], key)
+        with_it = [r for r in runs if isinstance(value_at(r, key), (int, float))]
+        pool = _held_pool(with_it, key)
         if pool:
-            _set(doc, key, round(float(np.median([flatten(r)[key] for r in pool])), 6))
+            _set(doc, key, round(float(np.median([value_at(with_it[i], key) for i in pool])), 6))
     doc["counts_varied"] = varied
     doc["merged_from"] = [{"file": n, "created_unix_s": r.get("created_unix_s"),
                            **{k: r.get("machine", {}).get(k) for k in ("steal_pct", "loadavg_1min")}}
@@ -278,11 +278,11 @@ def merged_baseline(runs: list[dict], names: list[str]) -> dict:
     return doc
 
 
-def _held_pool(runs: list[dict], key: str) -> list[dict]:
-    """The runs a `held` figure's baseline is the median of: those whose loop held its rate, if
-    at least half did, else all (the baseline then does not hold it either)."""
-    held = [r for r in runs if not held_problem(r, key)]
-    return held if 2 * len(held) >= len(runs) else runs
+def _held_pool(runs: list[dict], key: str) -> list[int]:
+    """The indices of the runs a `held` figure's baseline is the median of: those whose loop
+    held its rate, if at least half did, else all (the baseline then does not hold it either)."""
+    held = [i for i, r in enumerate(runs) if not held_problem(r, key)]
+    return held if 2 * len(held) >= len(runs) else list(range(len(runs)))
 
 
 def _set(doc: dict, key: str, value: float) -> None:

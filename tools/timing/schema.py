@@ -139,20 +139,20 @@ def compared(doc: dict, suites: list[str]) -> dict[str, tuple[Figure, float]]:
     return out
 
 
-def held_by_key(key: str) -> str:
-    """The HELD_BY key of a `held` figure's rate (`loop.<rate>. ...`)."""
-    return HELD_BY.replace("*", key.split(".")[1], 1)
+def value_at(doc: dict, key: str) -> object:
+    """A flattened key's value in a nested doc (`flatten`'s inverse for one key), or None."""
+    node: object = doc
+    for part in key.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return node
 
 
 def held_problem(doc: dict, key: str) -> str | None:
     """Why the loop of a `held` figure's rate did not hold it in the run `doc` (it skipped more
     than HELD_OVERRUN_PCT % of its deadlines, or has no overrun figure), or None."""
-    by = held_by_key(key)
     rate = key.split(".")[1]
-    node: object = doc
-    for part in by.split("."):
-        node = node.get(part) if isinstance(node, dict) else None
-    pct = node
+    by = HELD_BY.replace("*", rate, 1)
+    pct = value_at(doc, by)
     if not isinstance(pct, (int, float)) or isinstance(pct, bool):
         return f"no {by}"
     if pct > HELD_OVERRUN_PCT:
