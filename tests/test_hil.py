@@ -257,28 +257,28 @@ def test_lockstep_set_point_session_equals_the_offline_run_with_the_same_profile
             assert rep["control"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
 
 
-def test_the_core_layout_is_shared_on_a_small_host_at_1khz_and_split_above():
-    from tools.hil import SHARED_MAX_RATE_HZ, resolve_cores
-    assert resolve_cores("auto", 2, 1000.0) == "shared"
-    assert resolve_cores("auto", 1, 5000.0) == "shared"          # no other core to split onto
-    assert resolve_cores("auto", 2, SHARED_MAX_RATE_HZ * 2) == "split"
-    assert resolve_cores("auto", 8, 1000.0) == "split"            # a real RT box has cores to spare
-    assert resolve_cores("split", 2, 1000.0) == "split" and resolve_cores("shared", 8, 5000.0) == "shared"
+def test_the_core_layout_is_split_wherever_there_is_a_second_core():
+    from tools.hil import resolve_cores
+    assert resolve_cores("auto", 2) == "split"                    # shared went SAFE 4 of 4 (docs/hil.md)
+    assert resolve_cores("auto", 1) == "shared"                   # no other core to split onto
+    assert resolve_cores("auto", 8) == "split"
+    assert resolve_cores("split", 1) == "split" and resolve_cores("shared", 8) == "shared"
 
 
-def test_split_layout_session_runs_and_records_its_layout(tmp_path):
-    """The default on this 2-CPU host is the shared layout (the real-time test above); the
-    split one, with the controller's spinning sync window, must work as well."""
-    rc = dsmc(["hil", "--duration", "1", "--out", str(tmp_path), "--bus", allocate_session_bus(), "--cores", "split",
-               "--baseline-s", "0.2", "--position-timeout-ms", "2000", "--no-offline"])
+def test_shared_layout_session_runs_and_records_its_layout(tmp_path, gain_file_at):
+    """The default is the split layout (the real-time test above); the shared one, both nodes
+    on one core with the controller's sync window blocking, must work where it fits: at 100 Hz
+    (a gain file made for that rate) it fits on any host this has run on."""
+    rc = dsmc(["hil", "--duration", "1", "--out", str(tmp_path), "--bus", allocate_session_bus(), "--cores", "shared",
+               "--gains", gain_file_at(100.0), "--baseline-s", "0.2", "--position-timeout-ms", "2000",
+               "--no-offline"])
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rc in (0, 4) and rep["outcome"] in ("ok", "degraded"), rep["outcome_reasons"]
-    assert rep["session_run"]["cores"] == "split" and rep["session_run"]["sync_wait"] == "spin"
-    # the whole second ran (skipped deadlines counted: a noisy host steals 25 % at times)
-    assert rep["records_dropped"] == 0 and rep["timing"]["ticks"] + rep["timing"]["overruns"] >= 990
+    assert rep["session_run"]["cores"] == "shared" and rep["session_run"]["sync_wait"] == "block"
+    assert rep["records_dropped"] == 0 and rep["timing"]["ticks"] + rep["timing"]["overruns"] >= 99
     drive = json.loads((tmp_path / "drive.json").read_text())
-    assert drive["config"]["integrator"] == "compiled"
-    assert set(drive["config"]["cpus"]).isdisjoint(rep["rt_granted"]["controller"].get("affinity", [-1]))
+    assert drive["config"]["cpus"] == rep["rt_granted"]["controller"]["affinity"]
+    assert "rt off" in str(drive["rt_granted"]["sched_fifo"])
 
 
 def test_the_spin_baseline_brackets_the_session_with_the_drive_up_and_idle(tmp_path):
@@ -297,11 +297,11 @@ def test_the_spin_baseline_brackets_the_session_with_the_drive_up_and_idle(tmp_p
     parts = rep["timing"]["spin_baseline_parts_us"]
     assert parts["before"]["n"] == parts["after"]["n"] == 200
     assert rep["timing"]["spin_baseline_us"]["n"] == 400
-    if (os.cpu_count() or 1) <= 2:
-        assert rep["session_run"]["cores"] == "shared" and rep["session_run"]["sync_wait"] == "block"
+    if len(os.sched_getaffinity(0)) >= 2:  # the default layout, split, with the controller's spinning window
+        assert rep["session_run"]["cores"] == "split" and rep["session_run"]["sync_wait"] == "spin"
         drive = json.loads((tmp_path / "drive.json").read_text())
-        assert drive["config"]["cpus"] == rep["rt_granted"]["controller"]["affinity"]
-        assert "rt off" in str(drive["rt_granted"]["sched_fifo"])
+        assert drive["config"]["integrator"] == "compiled"
+        assert set(drive["config"]["cpus"]).isdisjoint(rep["rt_granted"]["controller"].get("affinity", [-1]))
 
 
 def test_the_summary_warns_when_the_modelled_can_bus_would_be_overloaded(capsys):

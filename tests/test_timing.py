@@ -158,6 +158,44 @@ def test_the_probe_observes_the_loop_the_node_runs():
     assert callable(loops.ControlStep.__call__)
 
 
+def test_the_loop_suites_calibration_runs_on_the_core_its_loops_run_on(monkeypatch):
+    """Each vCPU of this VM has its own slow phases, so the calibration a loop figure is divided
+    by is timed on the loop's core, and the process's affinity is given back afterwards."""
+    import os
+
+    from tools.timing.calibration import Calibration
+
+    allowed = os.sched_getaffinity(0)
+    if loop_suite.BENCH_CPU not in allowed or len(allowed) < 2:
+        pytest.skip(f"needs core {loop_suite.BENCH_CPU} and another: this process may use {sorted(allowed)}")
+    cal = Calibration()
+    seen: list[set[int]] = []
+    real = cal._blocks
+    monkeypatch.setattr(cal, "_blocks", lambda n: (seen.append(os.sched_getaffinity(0)), real(n)))
+    cal.block()
+    cal.cpu = loop_suite.BENCH_CPU
+    cal.block(2)
+    assert seen == [allowed, {loop_suite.BENCH_CPU}]
+    assert os.sched_getaffinity(0) == allowed and len(cal.python_ns) == 3
+
+
+@pytest.mark.integration
+def test_the_bare_loops_run_on_the_core_the_firmware_loop_runs_on(tmp_path):
+    """The firmware loop over each bare loop is a ratio of two tails: both from the same core
+    (core 0 takes the kernel's housekeeping, the other core does not)."""
+    from tools.timing.native import compile_native
+
+    for lang in ("python", "c"):
+        native = compile_native() if lang == "c" else "not needed"
+        got = loop_suite.run_spin(lang, 1000.0, 0.05, 300.0, 200.0, tmp_path, f"core-{lang}", native)
+        if not isinstance(native, str):
+            native.close()
+        if "skipped" in got.get("error", ""):
+            continue
+        assert "error" not in got, got
+        assert got["rt"]["granted"].get("affinity") == [loop_suite.BENCH_CPU], got["rt"]
+
+
 # --------------------------------------------------------------------------- dsmc bench --check
 SMALL = ["--kernel-rounds", "30", "--loop-rates", "10000", "--loop-seconds", "0.6", "--loop-rounds", "1",
          "--loop-variants", "auto", "--generous-s", "2"]
@@ -166,8 +204,8 @@ JUDGE_ONLY = ["--tolerance", "*=1000", "--tolerance", "kernel.*/*.step_per_calib
 """the figures each planted regression must move, judged; every other ratio figure passes (the
 committed tolerances are for the full-length suites; this test runs them short). The tick's
 undisturbed cost at 10 kHz (`exec_floor_us`, named exactly: judged although the loop does not
-hold 10 kHz, against a baseline of the same minute): ~18-25 us between sessions here, where the
-p50 moves 20-50 %; the 20 us busy wait makes it ~38 us (2x)"""
+hold 10 kHz, against a baseline of the same minute): ~18-25 us between sessions on one host of
+this VM, where the p50 moves 20-50 %; the planted busy wait is twice the baseline's floor"""
 
 
 def dsmc_bench(args: list[str], plant_spec: str = "") -> subprocess.CompletedProcess:
@@ -221,19 +259,22 @@ def test_bench_check_passes_the_unmodified_code_and_names_each_planted_regressio
     assert {"loop.200.firmware.gc_collections", "loop.200.firmware.alloc_objects_per_tick"} <= regressed(
         tmp_path / "counts")
 
-    # the busy wait moves the tick's undisturbed cost (~20 us at 10 kHz) by 20 us; a baseline
-    # taken in one of this VM's slow phases (everything up to 2x slower for seconds to minutes:
-    # a floor of 38 us and the calibration 1.4x was seen once in five runs) hides it, so a
-    # baseline is taken again, loop only, up to twice; the unmodified code never passes for
-    # the planted one (the check against the same baseline passed above, and a busy wait that
-    # did not move the floor would fail all three)
+    # a busy wait of twice the baseline's undisturbed tick cost in every tick: 3x the floor in
+    # the same regime. Sized from the floor, not fixed: at 10 kHz the floor was 18-25 us on the
+    # Intel Xeon host of 2026-12-15 and 93 us on the AMD EPYC host of 2026-12-23; and each vCPU
+    # switches on its own between two speeds 1.5x apart for seconds (calibration.py), which a
+    # wall-clock busy wait does not follow: a baseline on a slow core against a planted run on a
+    # fast one sees (F + 2F) / 1.5F = 2x, still over the 1.6 judged. A fixed 20 us was 1.3x there
+    # (CI, 2026-12-15: three attempts missed it). A baseline is taken again, loop only, up to
+    # twice; the unmodified code never passes for the planted one (it passed the same baseline above)
     for attempt in range(3):
         if attempt:
             base = tmp_path / f"base{attempt}"
             r = dsmc_bench(["--only", "loop", *SMALL, "--out", str(base)])
             assert r.returncode == 0, r.stderr[-2000:]
+        floor_us = json.loads((base / "bench.json").read_text())["loop"]["10000"]["firmware"]["exec_floor_us"]
         busy = dsmc_bench(["--check", str(base / "bench.json"), "--only", "loop", *JUDGE_ONLY, "--retries", "0",
-                           "--out", str(tmp_path / f"busy{attempt}")], "tick_busy_us=20")
+                           "--out", str(tmp_path / f"busy{attempt}")], f"tick_busy_us={2 * floor_us:.1f}")
         assert busy.returncode in (0, 1), busy.stderr[-2000:]
         if "loop.10000.firmware.exec_floor_us" in regressed(tmp_path / f"busy{attempt}"):
             break
@@ -254,6 +295,32 @@ def test_bench_check_refuses_another_schema_and_a_missing_suite_with_exit_2(tmp_
     assert r.returncode == 2 and "has no suite loop (it has: calibration, kernel)" in r.stderr
     r = dsmc_bench(["--check", str(mine), "--tolerance", "kernel.*=lots", "--out", str(tmp_path / "t")])
     assert r.returncode == 2 and "--tolerance 'kernel.*=lots': not a number" in r.stderr
+
+
+def test_bench_check_refuses_a_baseline_of_another_machine_unless_told(tmp_path):
+    """The tick's floor and the lateness are not normalised (a slower CPU is not a slower code
+    in them): a baseline of another CPU model or core count is refused before anything runs."""
+    from firmware_py.rt.params import ParamError
+    from tools.bench import BenchOptions
+    from tools.timing import schema
+
+    here = schema.machine()
+    doc = {"schema": "dsmc-bench/1", "config": {"suites": ["calibration", "kernel"]}, "kernel": {}, "calibration": {},
+           "machine": dict(here, cpu_model="Some Other CPU 9000")}
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(doc))
+    r = dsmc_bench(["--check", str(other), "--out", str(tmp_path / "o")])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert f"CPU 'Some Other CPU 9000' there, {here['cpu_model']!r} here" in r.stderr and "--any-machine" in r.stderr
+    assert not (tmp_path / "o" / "bench.json").exists()
+    BenchOptions(check=str(other), any_machine=True).validate()  # told: judged
+    doc["machine"] = dict(here, cores=here["cores"] + 2)
+    other.write_text(json.dumps(doc))
+    with pytest.raises(ParamError, match=f"cores {here['cores'] + 2} there, {here['cores']} here"):
+        BenchOptions(check=str(other)).validate()
+    doc["machine"] = here
+    other.write_text(json.dumps(doc))
+    BenchOptions(check=str(other)).validate()  # the same machine: accepted
 
 
 def test_a_planted_run_is_refused_as_a_baseline(tmp_path):

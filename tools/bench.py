@@ -65,6 +65,8 @@ class BenchOptions:
     tolerance: tuple = param((), help="with --check: relative tolerance T of every ratio figure, or PATTERN=T of "
                              f"those matching (repeatable, the last matching wins; default: {chk.TOLERANCES.name}, "
                              "derived from the measured spread)", kind="str", many=True, check=chk.tolerance_problem)
+    any_machine: bool = param(False, help="with --check: judge against a baseline measured on another CPU model or "
+                              "core count (its un-normalised figures, the tick's floor and lateness, then mean nothing)")
     retries: int = param(2, help="with --check: measure a suite with a regression again up to this many times; a "
                          "figure regresses only if it does in every attempt", ge=0, le=10)
     spread: tuple = param((), help="derive tolerances from the spread of these bench.json runs (at least two)",
@@ -100,6 +102,8 @@ class BenchOptions:
         for flag, v in (("--write", self.write), ("--write-baseline", self.write_baseline)):
             if v and not self.spread:
                 raise ParamError(f"{flag} {v}: only with --spread")
+        if self.any_machine and not self.check:
+            raise ParamError("--any-machine: only with --check")
         if self.tolerance and not self.check:
             raise ParamError(f"--tolerance {self.tolerance[0]!r}: only with --check")
         if len(self.spread) == 1:
@@ -115,6 +119,10 @@ class BenchOptions:
         unknown = [s for s in listed if s not in SUITES]
         if unknown:
             raise ParamError(f"--check {self.check}: unknown suite {', '.join(unknown)}; valid: {', '.join(SUITES)}")
+        other = chk.machine_problem(base.get("machine", {}), schema.machine())
+        if other and not self.any_machine:
+            raise ParamError(f"--check {self.check}: {other}: a baseline belongs to the machine it was measured on "
+                             "(make one here: README \"Benchmarks and the timing check\"; or --any-machine)")
         only = listed if self.only == "all" else _names(self.only)
         missing = [s for s in only if s not in listed or s not in base]
         if missing:
@@ -167,6 +175,7 @@ def measure(cfg: dict, out: Path) -> dict:
                 continue
             print(f"== {s}", flush=True)
             cal.suite = s
+            cal.cpu = loop_suite.BENCH_CPU if s == "loop" else None  # where its loops run (calibration.cpu)
             cal.block(2)
             t0 = time.perf_counter()
             try:
@@ -175,7 +184,7 @@ def measure(cfg: dict, out: Path) -> dict:
                 doc[s] = {"error": f"{type(exc).__name__}: {exc}"}
             wall[s] = round(time.perf_counter() - t0, 2)
             cal.block(2)
-            cal.suite = ""
+            cal.suite, cal.cpu = "", None
             progress.update(1)
     finally:
         progress.close()

@@ -37,27 +37,26 @@ HEARTBEAT_TIMEOUT_S = 20.0
 """how long the nodes may take to start (imports, numba, bus) before their first heartbeat,
 by default; --start-timeout-s raises it (a qemu guest under emulation needs minutes)"""
 
-SHARED_MAX_RATE_HZ = 1000.0
-"""--cores auto: above this rate one core cannot hold both nodes (a tick ~100 us, the
-drive's turn ~100 us and the udp sends do not fit in one period)"""
 SHARED_SPIN_FRACTION = 0.5
 """--cores shared: the controller sleeps to d - h/2, then spins: the drive does the rest of
 its cycle in the sleep, and the wake-up has half a period to come (the vCPU of an idle core
 can take several hundred us), while the busy share stays under the SCHED_FIFO limit"""
 
 
-def resolve_cores(choice: str, ncpu: int, rate_hz: float) -> str:
+def resolve_cores(choice: str, ncpu: int) -> str:
     """The node layout: "shared" (drive and controller on one core) or "split".
 
-    Why shared on a small VM: this host lets the VM keep both vCPUs busy for only a second
-    or two; after that two spinning processes see 7-27 % steal, one sees 0-3 %, and steal
-    is what makes wake-ups late. On one core, with the controller
-    SCHED_FIFO and the drive SCHED_OTHER, the drive runs exactly while the controller
-    waits for the position and sleeps, so the tick is never preempted."""
+    auto: split wherever there is a second core. Shared puts the controller's tick, its spin
+    (half a period) and the drive's whole cycle on one core: on the host of 2026-12-15 that
+    fitted at 1 kHz (the drive 220-270 us of CPU a cycle), and was the default on 2 CPUs; on the
+    host of 2026-12-23 (AMD EPYC, the interpreter ~3x slower) the drive needs 450-770 us and
+    controller 700 us, more than the period, and 4 of 4 10 s sessions went SAFE (no position
+    for 50 periods) where split completed 4 of 4 (docs/hil.md "Layout"); above 1 kHz one core
+    never held both."""
     if choice != "auto":
         return choice
     # one CPU: there is nothing to split onto
-    return "shared" if ncpu < 2 or (ncpu == 2 and rate_hz <= SHARED_MAX_RATE_HZ) else "split"
+    return "shared" if ncpu < 2 else "split"
 
 
 def default_gain_file() -> Path:
@@ -231,8 +230,8 @@ class HilOptions:
 
     out: str = param("out/hil", help="output folder", kind="str", path="outdir")
     cores: str = param("auto", help="split: the drive off the controller's core; shared: both on one core, the "
-                       "drive running while the controller waits; auto: shared on a host with 2 CPUs or fewer "
-                       f"up to {SHARED_MAX_RATE_HZ:g} Hz, else split (README, HIL)", choices=("auto", "split", "shared"))
+                       "drive running while the controller waits; auto: split wherever there is a second core "
+                       "(docs/hil.md, Layout)", choices=("auto", "split", "shared"))
     no_offline: bool = param(False, help="skip the offline comparison run")
     auth: bool = param(False, help="authenticate the command and state-request frames (with --profile fd or "
                        "fd-combined the positions too) with a key made for this session (OUT/frame.key; "
@@ -336,8 +335,8 @@ def plan_session(args: argparse.Namespace) -> SessionPlan:
             ctrl["duration_s"] = dur
     out = Path(hil.out)
     mode = ctrl.get("mode", "realtime")
-    ncpu = os.cpu_count() or 1
-    cores = resolve_cores(hil.cores, ncpu, rate) if mode == "realtime" else "split"
+    ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = resolve_cores(hil.cores, ncpu) if mode == "realtime" else "split"
     if ctrl.get("sync_wait") is None:
         ctrl["sync_wait"] = "block" if cores == "shared" else "spin"
     if ctrl.get("spin_us") is None and cores == "shared":

@@ -10,6 +10,7 @@ The workloads are fixed: changing them invalidates every baseline (the schema's 
 """
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -86,9 +87,24 @@ class Calibration:
         """the suite the next blocks belong to (`by_suite`: each suite is judged against the
         calibration taken while it ran, whatever else the run measured)"""
         self._by_suite: dict[str, tuple[list[float], list[float]]] = {}
+        self.cpu: int | None = None
+        """the core the next blocks run on (None: wherever the process is). On this VM each
+        vCPU switches on its own between two speeds 1.5x apart, for 0.2 s to minutes at a
+        time (2026-12-23: the python unit 24 / 36 us on core 0 and 1 alternately, 4000
+        blocks), so a suite whose figures come from a pinned loop is calibrated on its core"""
 
     def block(self, n: int = 1) -> None:
-        """Time `n` blocks of each workload (ns per unit)."""
+        """Time `n` blocks of each workload (ns per unit), on `self.cpu` if set."""
+        before = os.sched_getaffinity(0) if self.cpu is not None else None
+        if before is not None and self.cpu in before:
+            os.sched_setaffinity(0, {self.cpu})
+        try:
+            self._blocks(n)
+        finally:
+            if before is not None:
+                os.sched_setaffinity(0, before)
+
+    def _blocks(self, n: int) -> None:
         pc = time.perf_counter_ns
         npu = self._np
         for _ in range(n):

@@ -78,6 +78,15 @@ def bench_problem(path: str) -> str | None:
     return None
 
 
+def machine_problem(base: dict, here: dict) -> str | None:
+    """How the baseline's machine differs from this one in what moves the un-normalised figures
+    (CPU model, core count), or None. This VM has run on an Intel Xeon host and an AMD EPYC one
+    (2026-12-23): the 10 kHz tick's floor 18-25 us on the first, 93 us on the second."""
+    diffs = [f"{name} {base[k]!r} there, {here.get(k)!r} here" for k, name in (("cpu_model", "CPU"), ("cores", "cores"))
+             if k in base and base[k] != here.get(k)]
+    return "measured on another machine: " + "; ".join(diffs) if diffs else None
+
+
 def calibration_of(doc: dict, norm: str, suite: str = "") -> float:
     """The run's calibration figure for `norm` (ns per unit, p50), taken while `suite` ran if
     given (`calibration.by_suite`), else over the whole run; 1.0 for none."""

@@ -121,7 +121,8 @@ def run_spin(lang: str, rate_hz: float, seconds: float, spin_us: float, phase_us
         return {"error": f"skipped: {native}"}
     out = folder / f"{tag}.npy"
     cmd = _py("tools.timing.spin", "--lang", lang, "--rate", f"{rate_hz:g}", "--seconds", f"{seconds:g}",
-              "--spin-us", f"{spin_us:g}", "--phase-us", f"{phase_us:g}", "--rt", rt, "--out", str(out))
+              "--spin-us", f"{spin_us:g}", "--phase-us", f"{phase_us:g}", "--rt", rt, "--cpu", str(BENCH_CPU),
+              "--out", str(out))
     if lang == "c":
         cmd += ["--lib", native.path]  # type: ignore[union-attr]
     if rt_skip:
@@ -185,6 +186,7 @@ def run(out: Path, calibration: Calibration, native: Native | str, *, rates=RATE
                     else:
                         doc = run_spin("python" if loop == "spin_python" else "c", rate, seg, spin_us, phase_us,
                                        work, tag, native, rt=rt, rt_skip=skip)
+                    calibration.block()
                     if "error" in doc:
                         errors[(vname, loop)] = doc["error"]
                         continue
