@@ -233,12 +233,17 @@ def rejected(link: dict) -> int:
 
 
 def test_values_no_rig_produces_are_refused_on_both_sides(tmp_path):
-    """Refused as implausible wherever they land; one landing after the genuine frame of its
-    counter is a counter repeat, certain sign of a second sender: that node goes SAFE."""
+    """Refused as implausible where they land before the genuine frame of their counter; one
+    landing after it is a counter repeat, certain sign of a second sender: that node goes SAFE.
+    Which comes first is a race of the intruder against the genuine sender, and on a slower host
+    the intruder can lose every one (2026-12-23, AMD host: the first forged position landed after
+    the genuine one and the controller went SAFE at tick 108, none seen as implausible); the
+    implausibility checks themselves are test_measurement's and test_drive_guard's."""
     rc, rep, truth, intruder = session(tmp_path, extreme_values)
     ctrl, drive = rep["nodes"]["controller"]["link"], rep["nodes"]["drive"]["link"]
     assert intruder.sent >= 2
-    assert ctrl["implausible"] + drive["implausible"] >= 1
+    repeats = ctrl["counter_repeats"] + drive["counter_repeats"]
+    assert ctrl["implausible"] + drive["implausible"] >= 1 or repeats >= 1
     assert rejected(ctrl) + rejected(drive) >= intruder.sent * 0.9
     assert only_genuine_commands_applied(tmp_path, truth)
     current, old = stepped_on_genuine_and_current_positions_only(tmp_path)

@@ -215,17 +215,22 @@ def test_a_written_file_loads_back_to_the_same_matrices(tmp_path):
     assert gf.continuous["rho"] == 1600.0
 
 
-def _assert_same(a, b, where="$"):
+def _assert_same(a, b, where="$", scale=0.0):
+    """Equal to 1e-12 of each value, or of the largest in its list: a value computed as zero (the real
+    part of a closed-loop eigenvalue on the imaginary axis) is round-off of the order of its
+    neighbours times the machine epsilon, and that differs with the CPU the BLAS runs on
+    (2026-12-23: 4.0e-14 committed on an Intel host, 4.9e-14 on an AMD one, in a list whose largest is 1.75e4)."""
     if isinstance(a, dict):
         assert isinstance(b, dict) and a.keys() == b.keys(), where
         for k in a:
             _assert_same(a[k], b[k], f"{where}.{k}")
     elif isinstance(a, list):
         assert isinstance(b, list) and len(a) == len(b), where
+        here = max((abs(x) for x in a if isinstance(x, float)), default=0.0)
         for i, (x, y) in enumerate(zip(a, b)):
-            _assert_same(x, y, f"{where}[{i}]")
+            _assert_same(x, y, f"{where}[{i}]", here)
     elif isinstance(a, float) and isinstance(b, float):
-        assert b == pytest.approx(a, rel=1e-12, abs=1e-15), where
+        assert b == pytest.approx(a, rel=1e-12, abs=max(1e-15, 1e-12 * scale)), where
     else:
         assert a == b, where
 

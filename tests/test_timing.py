@@ -321,6 +321,31 @@ def test_bench_check_refuses_a_baseline_of_another_machine_unless_told(tmp_path)
     doc["machine"] = here
     other.write_text(json.dumps(doc))
     BenchOptions(check=str(other)).validate()  # the same machine: accepted
+    # one machine's runs make its tolerances
+    mixed = tmp_path / "mixed.json"
+    mixed.write_text(json.dumps(dict(doc, machine=dict(here, cpu_model="Some Other CPU 9000"))))
+    with pytest.raises(ParamError, match=f"--spread {mixed}: measured on another machine: CPU {here['cpu_model']!r} "
+                                         f"in {other}, 'Some Other CPU 9000' in this one"):
+        BenchOptions(spread=(str(other), str(mixed))).validate()
+
+
+def test_bench_check_takes_the_tolerances_of_the_baselines_machine_and_refuses_a_broken_file(tmp_path):
+    from tools.bench import BenchOptions
+    from tools.timing import check as chk
+
+    mine = tmp_path / "tol.json"
+    mine.write_text(json.dumps({"schema": "dsmc-bench/1/tolerances", "tolerances": {"kernel.*": 0.25}}))
+    assert chk.load_tolerances(mine) == {"kernel.*": 0.25}
+    assert BenchOptions().tolerances is None  # the committed file, wherever dsmc runs from
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({"schema": "dsmc-bench/1", "config": {"suites": ["calibration", "kernel"]},
+                                "kernel": {}, "calibration": {}}))
+    for text, why in (("{", "not JSON"), (json.dumps({"schema": "dsmc-bench/1"}), "schema 'dsmc-bench/1', expected"),
+                      (json.dumps({"schema": "dsmc-bench/1/tolerances", "tolerances": {"k": -1}}),
+                       "tolerances k: each must be a finite number >= 0")):
+        mine.write_text(text)
+        r = dsmc_bench(["--check", str(base), "--tolerances", str(mine), "--out", str(tmp_path / "o")])
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and why in r.stderr, r.stderr
 
 
 def test_a_planted_run_is_refused_as_a_baseline(tmp_path):

@@ -65,6 +65,9 @@ class BenchOptions:
     tolerance: tuple = param((), help="with --check: relative tolerance T of every ratio figure, or PATTERN=T of "
                              f"those matching (repeatable, the last matching wins; default: {chk.TOLERANCES.name}, "
                              "derived from the measured spread)", kind="str", many=True, check=chk.tolerance_problem)
+    tolerances: str | None = param(None, help="with --check: the derived tolerances, a `--spread --write` file of "
+                                   f"the baseline's machine (default: {chk.TOLERANCES.name})", kind="str", path="in",
+                                   check=chk.tolerances_problem)
     any_machine: bool = param(False, help="with --check: judge against a baseline measured on another CPU model or "
                               "core count (its un-normalised figures, the tick's floor and lateness, then mean nothing)")
     retries: int = param(2, help="with --check: measure a suite with a regression again up to this many times; a "
@@ -108,6 +111,13 @@ class BenchOptions:
             raise ParamError(f"--tolerance {self.tolerance[0]!r}: only with --check")
         if len(self.spread) == 1:
             raise ParamError(f"--spread {self.spread[0]}: needs at least two runs")
+        if self.spread:
+            first = chk.load_bench(self.spread[0]).get("machine", {})
+            for other in self.spread[1:]:
+                why = chk.machine_problem(first, chk.load_bench(other).get("machine", {}),
+                                          (f"in {self.spread[0]}", "in this one"))
+                if why:
+                    raise ParamError(f"--spread {other}: {why}: one machine's runs make its tolerances")
         if self.check:
             self.check_suites()
 
@@ -250,7 +260,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     judged = [s for s in cfg["suites"] if s != "calibration"] + ["calibration"]
     try:
-        res = chk.compare(base, doc, judged, chk.load_tolerances(), given)
+        derived = chk.load_tolerances(opts.tolerances or chk.TOLERANCES)
+        res = chk.compare(base, doc, judged, derived, given)
         attempts = [res]
         for i in range(opts.retries):
             again = sorted({r["key"].split(".")[0] for r in res["regressions"]} - {"calibration"}, key=SUITES.index)
@@ -260,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
                   f"({i + 1} of {opts.retries})", flush=True)
             redo = measure(dict(cfg, suites=["calibration", *again]), out / f"retry{i + 1}")
             (out / f"retry{i + 1}" / "bench.json").write_text(json.dumps(redo, indent=1, default=str) + "\n")
-            attempts.append(chk.compare(base, redo, [*again, "calibration"], chk.load_tolerances(), given))
+            attempts.append(chk.compare(base, redo, [*again, "calibration"], derived, given))
             res = dict(res, regressions=chk.merge_attempts(attempts))
     except chk.BadInput as e:
         print(f"dsmc bench: error: {e}", file=sys.stderr)

@@ -78,11 +78,12 @@ def bench_problem(path: str) -> str | None:
     return None
 
 
-def machine_problem(base: dict, here: dict) -> str | None:
+def machine_problem(base: dict, here: dict, names: tuple[str, str] = ("there", "here")) -> str | None:
     """How the baseline's machine differs from this one in what moves the un-normalised figures
     (CPU model, core count), or None. This VM has run on an Intel Xeon host and an AMD EPYC one
     (2026-12-23): the 10 kHz tick's floor 18-25 us on the first, 93 us on the second."""
-    diffs = [f"{name} {base[k]!r} there, {here.get(k)!r} here" for k, name in (("cpu_model", "CPU"), ("cores", "cores"))
+    diffs = [f"{name} {base[k]!r} {names[0]}, {here.get(k)!r} {names[1]}"
+             for k, name in (("cpu_model", "CPU"), ("cores", "cores"))
              if k in base and base[k] != here.get(k)]
     return "measured on another machine: " + "; ".join(diffs) if diffs else None
 
@@ -132,10 +133,36 @@ def parse_tolerances(items: list[str] | tuple[str, ...]) -> list[tuple[str, floa
     return out
 
 
-def load_tolerances(path: Path = TOLERANCES) -> dict[str, float]:
-    if not path.exists():
+def load_tolerances(path: str | Path = TOLERANCES) -> dict[str, float]:
+    """The tolerances of a `--spread --write` file ({} if the default one is absent).
+    :raises BadInput: one line naming the problem."""
+    path = Path(path)
+    if path == TOLERANCES and not path.exists():
         return {}
-    return dict(json.loads(path.read_text()).get("tolerances", {}))
+    try:
+        doc = json.loads(path.read_text())
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read: {e.strerror}") from None
+    except ValueError as e:
+        raise BadInput(f"{path}: not JSON: {e}") from None
+    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA + "/tolerances":
+        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
+        raise BadInput(f"{path}: schema {got!r}, expected {SCHEMA + '/tolerances'!r}")
+    tols = doc.get("tolerances")
+    bad = [k for k, v in tols.items() if not isinstance(v, (int, float)) or isinstance(v, bool) or not
+           math.isfinite(v) or v < 0] if isinstance(tols, dict) else ["(not an object)"]
+    if bad:
+        raise BadInput(f"{path}: tolerances {', '.join(map(str, bad[:3]))}: each must be a finite number >= 0")
+    return {str(k): float(v) for k, v in tols.items()}
+
+
+def tolerances_problem(path: str) -> str | None:
+    """Why `path` is not a tolerances file `load_tolerances` accepts, or None (the option check's form)."""
+    try:
+        load_tolerances(path)
+    except BadInput as e:
+        return str(e).removeprefix(f"{path}: ")
+    return None
 
 
 def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
