@@ -336,7 +336,12 @@ def test_bench_check_takes_the_tolerances_of_the_baselines_machine_and_refuses_a
     mine = tmp_path / "tol.json"
     mine.write_text(json.dumps({"schema": "dsmc-bench/1/tolerances", "tolerances": {"kernel.*": 0.25}}))
     assert chk.load_tolerances(mine) == {"kernel.*": 0.25}
-    assert BenchOptions().tolerances is None  # the committed file, wherever dsmc runs from
+    assert BenchOptions().tolerances is None  # the one beside the baseline, or the committed file
+    pair = tmp_path / "bench_baseline-other.json"
+    assert chk.tolerances_beside(pair) == chk.TOLERANCES
+    (tmp_path / "bench_tolerances-other.json").write_text(mine.read_text())
+    assert chk.tolerances_beside(pair) == tmp_path / "bench_tolerances-other.json"
+    assert chk.tolerances_beside(chk.TOLERANCES.with_name("bench_baseline.json")) == chk.TOLERANCES
     base = tmp_path / "base.json"
     base.write_text(json.dumps({"schema": "dsmc-bench/1", "config": {"suites": ["calibration", "kernel"]},
                                 "kernel": {}, "calibration": {}}))
@@ -507,3 +512,34 @@ def test_the_readme_documents_every_figure_of_the_schema_with_how_it_is_compared
         row = rows.get(f"`{f.pattern}`")
         assert row is not None, f"README has no row for {f.pattern}"
         assert f.compare in row.split("|")[3], (f.pattern, f.compare)
+
+
+def test_bench_table_of_check_verdicts_gives_one_row_each_with_its_host(tmp_path):
+    """`dsmc bench --table DIR/check.json...`: the README's false-alarm and detection table, made
+    from the verdicts as written, planted ones too; mixed with bench.json runs it is refused."""
+    base = {"schema": "dsmc-bench/1/check", "passed": True, "regressions": [], "attempts": [{}],
+            "noise": {"calibration_now_over_baseline": {"python": 0.91, "numpy": 0.84}},
+            "machine": {"steal_pct": 0.03, "busy_pct": 48.2, "loadavg_1min": 0.8},
+            "created_unix_s": 1766527200.0, "planted": None}
+    caught = dict(base, passed=False, attempts=[{}, {}, {}], planted={"kernel_slowdown": 1.2},
+                  regressions=[{"key": f"kernel.{c}/sign.step_per_calibration"} for c in ("aem-dsmc", "sf-smc")]
+                  + [{"key": "loop.1000.firmware.exec_floor_us"}])
+    files = []
+    for name, doc in (("clean-1", base), ("kernel-1", caught)):
+        (tmp_path / name).mkdir()
+        files.append(tmp_path / name / "check.json")
+        files[-1].write_text(json.dumps(doc))
+    r = dsmc_bench(["--table", *map(str, files)])
+    assert r.returncode == 0, r.stderr
+    rows = [line for line in r.stdout.splitlines() if line.startswith("| 2")]
+    assert rows == ["| 22:00:00 | clean-1 | - | exit 0 | 1 | none | 0.91 / 0.84 | 0.03 | 48.2 | 0.8 |",
+                    "| 22:00:00 | kernel-1 | kernel_slowdown=1.2 | exit 1 | 3 | 3 figures, 2 `step_per_calibration` "
+                    "| 0.91 / 0.84 | 0.03 | 48.2 | 0.8 |"]
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps({"schema": "dsmc-bench/1"}))
+    r = dsmc_bench(["--table", str(files[0]), str(bench)])
+    assert r.returncode == 2 and r.stderr.strip() == ("dsmc bench: error: --table: check.json and bench.json files "
+                                                      "mixed: one table at a time")
+    files[0].write_text(json.dumps({"schema": "other/1"}))
+    r = dsmc_bench(["--table", str(files[0])])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "schema 'other/1'" in r.stderr

@@ -66,8 +66,9 @@ class BenchOptions:
                              f"those matching (repeatable, the last matching wins; default: {chk.TOLERANCES.name}, "
                              "derived from the measured spread)", kind="str", many=True, check=chk.tolerance_problem)
     tolerances: str | None = param(None, help="with --check: the derived tolerances, a `--spread --write` file of "
-                                   f"the baseline's machine (default: {chk.TOLERANCES.name})", kind="str", path="in",
-                                   check=chk.tolerances_problem)
+                                   "the baseline's machine (default: the baseline's name with `baseline` made "
+                                   f"`tolerances`, beside it, where there is one, else {chk.TOLERANCES.name})",
+                                   kind="str", path="in", check=chk.tolerances_problem)
     any_machine: bool = param(False, help="with --check: judge against a baseline measured on another CPU model or "
                               "core count (its un-normalised figures, the tick's floor and lateness, then mean nothing)")
     retries: int = param(2, help="with --check: measure a suite with a regression again up to this many times; a "
@@ -77,8 +78,9 @@ class BenchOptions:
     write: str | None = param(None, help="with --spread: write the tolerances here", kind="str", path="out")
     write_baseline: str | None = param(None, help="with --spread: write the runs' median here as a baseline",
                                        kind="str", path="out")
-    table: tuple = param((), help="print the README's Markdown tables of these bench.json runs", kind="str",
-                         many=True, spaced=True, path="in", check=chk.bench_problem)
+    table: tuple = param((), help="print the README's Markdown tables of these bench.json runs, or of these "
+                         "check.json verdicts (one row each, with the host's steal, busy share and load)", kind="str",
+                         many=True, spaced=True, path="in", check=chk.table_problem)
     kernel_rounds: int = param(80, help="kernel suite: blocks of each case", ge=1, le=10_000)
     loop_rates: tuple = param((1000.0, 2000.0, 5000.0, 10000.0), help="loop suite: rates", kind="floats",
                               unit="Hz", gt=0, le=MAX_RATE_HZ)
@@ -260,7 +262,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     judged = [s for s in cfg["suites"] if s != "calibration"] + ["calibration"]
     try:
-        derived = chk.load_tolerances(opts.tolerances or chk.TOLERANCES)
+        derived = chk.load_tolerances(opts.tolerances or chk.tolerances_beside(opts.check))
         res = chk.compare(base, doc, judged, derived, given)
         attempts = [res]
         for i in range(opts.retries):
@@ -276,10 +278,13 @@ def run(args: argparse.Namespace) -> int:
     except chk.BadInput as e:
         print(f"dsmc bench: error: {e}", file=sys.stderr)
         return 2
-    res["passed"] = not res["regressions"]
+    res = {"schema": chk.CHECK_SCHEMA, **res, "passed": not res["regressions"]}
     res["attempts"] = [{"regressions": [r["key"] for r in a["regressions"]], "steal_pct": a["noise"]["steal_pct"]["now"],
                         "calibration_now_over_baseline": a["noise"]["calibration_now_over_baseline"]} for a in attempts]
     res["baseline"] = str(opts.check)
+    res["tolerances"] = str(opts.tolerances or chk.tolerances_beside(opts.check))
+    res["machine"] = {k: doc.get("machine", {}).get(k) for k in ("steal_pct", "busy_pct", "loadavg_1min")}
+    res["created_unix_s"], res["planted"] = doc.get("created_unix_s"), doc.get("planted")
     (out / "check.json").write_text(json.dumps(res, indent=1, default=str) + "\n")
     for r in res["regressions"]:
         ratio = f"ratio {r['ratio']} > 1 + {r['tolerance']}" if r["ratio"] is not None else "counts differ"
@@ -294,8 +299,16 @@ def run(args: argparse.Namespace) -> int:
 def _table(opts: BenchOptions) -> int:
     from tools.timing import tables
 
-    runs = [chk.load_bench(p) for p in opts.table]
+    docs = [chk.load_table_input(p) for p in opts.table]
     names = [Path(p).parent.name or str(p) for p in opts.table]
+    if any(d["schema"] == chk.CHECK_SCHEMA for d in docs):
+        if not all(d["schema"] == chk.CHECK_SCHEMA for d in docs):
+            print("dsmc bench: error: --table: check.json and bench.json files mixed: one table at a time",
+                  file=sys.stderr)
+            return 2
+        print(tables.checks_table(docs, names))
+        return 0
+    runs = docs
     print(tables.runs_table(runs, names), end="\n\n")
     if all("kernel" in r for r in runs):
         print(tables.kernel_table(runs), end="\n\n")

@@ -68,6 +68,33 @@ def load_bench(path: str | Path) -> dict:
     return doc
 
 
+CHECK_SCHEMA = SCHEMA + "/check"
+
+
+def load_table_input(path: str | Path) -> dict:
+    """A bench.json (planted ones too: a table shows what was measured) or a check.json of this
+    schema, for `--table`. :raises BadInput: one line naming the problem."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read: {e.strerror}") from None
+    except ValueError as e:
+        raise BadInput(f"{path}: not JSON: {e}") from None
+    if not isinstance(doc, dict) or doc.get("schema") not in (SCHEMA, CHECK_SCHEMA):
+        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
+        raise BadInput(f"{path}: schema {got!r}, expected {SCHEMA!r} or {CHECK_SCHEMA!r}")
+    return doc
+
+
+def table_problem(path: str) -> str | None:
+    """Why `path` is not a `--table` input, or None (the option checks' form)."""
+    try:
+        load_table_input(path)
+    except BadInput as e:
+        return str(e).removeprefix(f"{path}: ")
+    return None
+
+
 def bench_problem(path: str) -> str | None:
     """Why `path` is not a bench.json `load_bench` accepts, or None (the option checks' form:
     the message without the path, which the option's error names)."""
@@ -154,6 +181,20 @@ def load_tolerances(path: str | Path = TOLERANCES) -> dict[str, float]:
     if bad:
         raise BadInput(f"{path}: tolerances {', '.join(map(str, bad[:3]))}: each must be a finite number >= 0")
     return {str(k): float(v) for k, v in tols.items()}
+
+
+def tolerances_beside(baseline: str | Path) -> Path:
+    """The derived tolerances that go with a baseline: the file of its name with `baseline` made
+    `tolerances`, in its folder, where there is one (`bench_baseline-amd-epyc.json` ->
+    `bench_tolerances-amd-epyc.json`), else the committed default. A baseline and its tolerances
+    are one machine's pair, made by one `--spread` command; naming the pair once keeps a check from
+    judging one machine's figures by another's spread."""
+    baseline = Path(baseline)
+    if "baseline" in baseline.name:
+        beside = baseline.with_name(baseline.name.replace("baseline", "tolerances"))
+        if beside.exists():
+            return beside
+    return TOLERANCES
 
 
 def tolerances_problem(path: str) -> str | None:

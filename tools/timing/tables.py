@@ -1,6 +1,6 @@
 """`dsmc bench --table RUN.json...`: the README's Markdown tables from bench runs (the kernel
 per case, the loops per rate against the same run's spin loops, one row per run with its
-steal and load)."""
+steal and load; or one row per `--check` verdict)."""
 from __future__ import annotations
 
 import time
@@ -66,4 +66,34 @@ def loop_table(runs: list[dict], names: list[str]) -> str:
                      for q in ("p99", "p999")]
             out.append(f"| {n} | {rate} | {' | '.join(cells)} | {_fmt((fw.get('exec_us') or {}).get('p50'))} | "
                        f"{shown[0]} / {shown[1]} |")
+    return "\n".join(out)
+
+
+def _named(regressions: list[dict]) -> str:
+    """The regressions a check named, shortest first: the count, then each key past its suite's
+    rate (`loop.1000.firmware.exec_floor_us` -> `1000 exec_floor_us`), or for the kernel how
+    many of its cases' `step_per_calibration` regressed."""
+    if not regressions:
+        return "none"
+    keys = [r["key"] for r in regressions]
+    cases = [k for k in keys if k.startswith("kernel.") and k.endswith(".step_per_calibration")]
+    if cases:
+        return f"{len(keys)} figures, {len(cases)} `step_per_calibration`"
+    short = [" ".join(k.split(".")[1:2] + k.split(".")[3:]) if k.startswith("loop.") else k for k in keys]
+    return f"{len(keys)}: {', '.join(short)}"
+
+
+def checks_table(checks: list[dict], names: list[str]) -> str:
+    """One row per `dsmc bench --check` verdict (its check.json): when, what was planted, the
+    exit code, the attempts, what it named, the calibration now over the baseline's, and the host
+    over the run, so a table of false alarms and detections carries its noise with it."""
+    out = ["| UTC | run | planted | verdict | attempts | regressions named | calibration now/baseline python / numpy "
+           "| steal % | busy % | load |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for n, c in zip(names, checks):
+        m, cal = c.get("machine") or {}, c.get("noise", {}).get("calibration_now_over_baseline", {})
+        t = time.strftime("%H:%M:%S", time.gmtime(c["created_unix_s"])) if c.get("created_unix_s") else "-"
+        planted = ", ".join(f"{k}={v}" for k, v in (c.get("planted") or {}).items()) or "-"
+        out.append(f"| {t} | {n} | {planted} | exit {0 if c['passed'] else 1} | {len(c.get('attempts', []))} | "
+                   f"{_named(c['regressions'])} | {_fmt(cal.get('python'), 4)} / {_fmt(cal.get('numpy'), 4)} | "
+                   f"{_fmt(m.get('steal_pct'), 2)} | {_fmt(m.get('busy_pct'), 3)} | {_fmt(m.get('loadavg_1min'), 3)} |")
     return "\n".join(out)
