@@ -521,7 +521,7 @@ def test_bench_table_of_check_verdicts_gives_one_row_each_with_its_host(tmp_path
             "noise": {"calibration_now_over_baseline": {"python": 0.91, "numpy": 0.84}},
             "machine": {"steal_pct": 0.03, "busy_pct": 48.2, "loadavg_1min": 0.8},
             "created_unix_s": 1766527200.0, "planted": None}
-    caught = dict(base, passed=False, attempts=[{}, {}, {}], planted={"kernel_slowdown": 1.2},
+    caught = dict(base, passed=False, attempts=[{}, {}, {}], planted={"kernel_slowdown": {"requested": 1.2, "burn_iterations": 5, "measured": 1.183}},
                   regressions=[{"key": f"kernel.{c}/sign.step_per_calibration"} for c in ("aem-dsmc", "sf-smc")]
                   + [{"key": "loop.1000.firmware.exec_floor_us"}])
     files = []
@@ -533,7 +533,7 @@ def test_bench_table_of_check_verdicts_gives_one_row_each_with_its_host(tmp_path
     assert r.returncode == 0, r.stderr
     rows = [line for line in r.stdout.splitlines() if line.startswith("| 2")]
     assert rows == ["| 22:00:00 | clean-1 | - | exit 0 | 1 | none | 0.91 / 0.84 | 0.03 | 48.2 | 0.8 |",
-                    "| 22:00:00 | kernel-1 | kernel_slowdown=1.2 | exit 1 | 3 | 3 figures, 2 `step_per_calibration` "
+                    "| 22:00:00 | kernel-1 | kernel_slowdown=1.2 (measured 1.18) | exit 1 | 3 | 3 figures, 2 `step_per_calibration` "
                     "| 0.91 / 0.84 | 0.03 | 48.2 | 0.8 |"]
     bench = tmp_path / "bench.json"
     bench.write_text(json.dumps({"schema": "dsmc-bench/1"}))
@@ -543,3 +543,21 @@ def test_bench_table_of_check_verdicts_gives_one_row_each_with_its_host(tmp_path
     files[0].write_text(json.dumps({"schema": "other/1"}))
     r = dsmc_bench(["--table", str(files[0])])
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "schema 'other/1'" in r.stderr
+
+
+@pytest.mark.parametrize("suffix", ["", "-amd-epyc"])
+def test_each_committed_baseline_and_its_tolerances_are_what_their_runs_make(suffix):
+    """One machine's pair, made by one `--spread` command of the runs it names: derived again
+    from those committed runs, equal figure for figure (a hand edit or a run gone missing fails)."""
+    from tools.timing import check as chk
+
+    base_path = ROOT / "tools" / f"bench_baseline{suffix}.json"
+    tol_path = chk.tolerances_beside(base_path)
+    assert tol_path.name == f"bench_tolerances{suffix}.json"
+    base, tol = json.loads(base_path.read_text()), json.loads(tol_path.read_text())
+    names = [m["file"] for m in base["merged_from"]]
+    assert names == [r["file"] for r in tol["runs"]]
+    runs = [chk.load_bench(ROOT / n) for n in names]
+    assert len({(r["machine"]["cpu_model"], r["machine"]["cores"]) for r in runs}) == 1
+    assert json.loads(json.dumps(chk.spread(runs, names))) == tol
+    assert json.loads(json.dumps(chk.merged_baseline(runs, names))) == base

@@ -79,20 +79,22 @@ def _named(regressions: list[dict]) -> str:
     cases = [k for k in keys if k.startswith("kernel.") and k.endswith(".step_per_calibration")]
     if cases:
         return f"{len(keys)} figures, {len(cases)} `step_per_calibration`"
-    short = [" ".join(k.split(".")[1:2] + k.split(".")[3:]) if k.startswith("loop.") else k for k in keys]
+    short = [f"{k.split('.')[1]} {'.'.join(k.split('.')[3:])}" if k.startswith("loop.") else k for k in keys]
     return f"{len(keys)}: {', '.join(short)}"
 
 
 def checks_table(checks: list[dict], names: list[str]) -> str:
     """One row per `dsmc bench --check` verdict (its check.json): when, what was planted, the
     exit code, the attempts, what it named, the calibration now over the baseline's, and the host
-    over the run, so a table of false alarms and detections carries its noise with it."""
+    over the run, so a table of false alarms and detections carries its noise with it; in the order
+    they ran."""
     out = ["| UTC | run | planted | verdict | attempts | regressions named | calibration now/baseline python / numpy "
            "| steal % | busy % | load |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for n, c in zip(names, checks):
+    for n, c in sorted(zip(names, checks), key=lambda nc: nc[1].get("created_unix_s") or 0):
         m, cal = c.get("machine") or {}, c.get("noise", {}).get("calibration_now_over_baseline", {})
         t = time.strftime("%H:%M:%S", time.gmtime(c["created_unix_s"])) if c.get("created_unix_s") else "-"
-        planted = ", ".join(f"{k}={v}" for k, v in (c.get("planted") or {}).items()) or "-"
+        planted = ", ".join(f"{k}={v['requested']:g} (measured {v['measured']:.3g})" if isinstance(v, dict) else
+                            f"{k}={v:g}" for k, v in (c.get("planted") or {}).items()) or "-"
         out.append(f"| {t} | {n} | {planted} | exit {0 if c['passed'] else 1} | {len(c.get('attempts', []))} | "
                    f"{_named(c['regressions'])} | {_fmt(cal.get('python'), 4)} / {_fmt(cal.get('numpy'), 4)} | "
                    f"{_fmt(m.get('steal_pct'), 2)} | {_fmt(m.get('busy_pct'), 3)} | {_fmt(m.get('loadavg_1min'), 3)} |")
