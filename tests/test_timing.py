@@ -342,6 +342,16 @@ def test_bench_check_takes_the_tolerances_of_the_baselines_machine_and_refuses_a
     (tmp_path / "bench_tolerances-other.json").write_text(mine.read_text())
     assert chk.tolerances_beside(pair) == tmp_path / "bench_tolerances-other.json"
     assert chk.tolerances_beside(chk.TOLERANCES.with_name("bench_baseline.json")) == chk.TOLERANCES
+    paired = tmp_path / "bench_baseline-other.json"
+    paired.write_text(json.dumps({"schema": "dsmc-bench/1", "config": {"suites": ["calibration", "kernel"]},
+                                  "kernel": {}, "calibration": {}}))
+    (tmp_path / "bench_tolerances-other.json").write_text("{")
+    t0 = time.monotonic()
+    r = dsmc_bench(["--check", str(paired), "--out", str(tmp_path / "o")])
+    assert r.returncode == 2 and r.stderr.strip() == (f"dsmc bench: error: {tmp_path}/bench_tolerances-other.json: "
+                                                      "not JSON: Expecting property name enclosed in double quotes: "
+                                                      "line 1 column 2 (char 1)"), r.stderr
+    assert not (tmp_path / "o" / "bench.json").exists() and time.monotonic() - t0 < 30  # nothing was measured
     base = tmp_path / "base.json"
     base.write_text(json.dumps({"schema": "dsmc-bench/1", "config": {"suites": ["calibration", "kernel"]},
                                 "kernel": {}, "calibration": {}}))

@@ -252,6 +252,11 @@ def run(args: argparse.Namespace) -> int:
     if opts.check:
         base = chk.load_bench(opts.check)
         cfg = dict(base["config"], suites=opts.check_suites())
+        try:  # the pair's tolerances are read before anything is measured: a broken file costs no run
+            derived = chk.load_tolerances(opts.tolerances or chk.tolerances_beside(opts.check))
+        except chk.BadInput as e:
+            print(f"dsmc bench: error: {e}", file=sys.stderr)
+            return 2
     else:
         cfg = opts.config()
     doc = measure(cfg, out)
@@ -262,7 +267,6 @@ def run(args: argparse.Namespace) -> int:
         return 0
     judged = [s for s in cfg["suites"] if s != "calibration"] + ["calibration"]
     try:
-        derived = chk.load_tolerances(opts.tolerances or chk.tolerances_beside(opts.check))
         res = chk.compare(base, doc, judged, derived, given)
         attempts = [res]
         for i in range(opts.retries):
@@ -300,7 +304,7 @@ def _table(opts: BenchOptions) -> int:
     from tools.timing import tables
 
     docs = [chk.load_table_input(p) for p in opts.table]
-    names = [Path(p).parent.name or str(p) for p in opts.table]
+    names = [Path(p).parent.name if Path(p).name in ("bench.json", "check.json") else Path(p).stem for p in opts.table]
     if any(d["schema"] == chk.CHECK_SCHEMA for d in docs):
         if not all(d["schema"] == chk.CHECK_SCHEMA for d in docs):
             print("dsmc bench: error: --table: check.json and bench.json files mixed: one table at a time",

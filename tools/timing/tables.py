@@ -13,12 +13,13 @@ def _fmt(v, nd: int = 3) -> str:
 
 
 def runs_table(runs: list[dict], names: list[str]) -> str:
-    out = ["| run | started (UTC) | steal % | load 1 min (start -> end) | calibration python / numpy ns |",
-           "|---|---|---|---|---|"]
+    out = ["| run | started (UTC) | steal % | busy % | load 1 min (start -> end) | calibration python / numpy ns |",
+           "|---|---|---|---|---|---|"]
     for n, r in zip(names, runs):
         m, c = r.get("machine", {}), r.get("calibration", {})
         t = time.strftime("%H:%M", time.gmtime(r.get("created_unix_s", 0)))
-        out.append(f"| {n} | {t} | {m.get('steal_pct')} | {_fmt(m.get('loadavg_1min_start'))} -> "
+        out.append(f"| {n} | {t} | {m.get('steal_pct')} | {_fmt(m.get('busy_pct'), 3)} | "
+                   f"{_fmt(m.get('loadavg_1min_start'))} -> "
                    f"{_fmt(m.get('loadavg_1min'))} | {_fmt(c.get('python_ns', {}).get('p50'), 4)} / "
                    f"{_fmt(c.get('numpy_ns', {}).get('p50'), 4)} |")
     return "\n".join(out)
