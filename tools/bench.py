@@ -252,8 +252,9 @@ def run(args: argparse.Namespace) -> int:
     if opts.check:
         base = chk.load_bench(opts.check)
         cfg = dict(base["config"], suites=opts.check_suites())
+        tolerances = opts.tolerances or chk.tolerances_beside(opts.check)
         try:  # the pair's tolerances are read before anything is measured: a broken file costs no run
-            derived = chk.load_tolerances(opts.tolerances or chk.tolerances_beside(opts.check))
+            derived = chk.load_tolerances(tolerances)
         except chk.BadInput as e:
             print(f"dsmc bench: error: {e}", file=sys.stderr)
             return 2
@@ -286,8 +287,8 @@ def run(args: argparse.Namespace) -> int:
     res["attempts"] = [{"regressions": [r["key"] for r in a["regressions"]], "steal_pct": a["noise"]["steal_pct"]["now"],
                         "calibration_now_over_baseline": a["noise"]["calibration_now_over_baseline"]} for a in attempts]
     res["baseline"] = str(opts.check)
-    res["tolerances"] = str(opts.tolerances or chk.tolerances_beside(opts.check))
-    res["machine"] = {k: doc.get("machine", {}).get(k) for k in ("steal_pct", "busy_pct", "loadavg_1min")}
+    res["tolerances"] = str(tolerances)
+    res["machine"] = {k: doc.get("machine", {}).get(k) for k in schema.HOST_FIGURES}
     res["created_unix_s"], res["planted"] = doc.get("created_unix_s"), doc.get("planted")
     (out / "check.json").write_text(json.dumps(res, indent=1, default=str) + "\n")
     for r in res["regressions"]:

@@ -49,7 +49,7 @@ def resolve_cores(choice: str, ncpu: int) -> str:
     auto: split wherever there is a second core. Shared puts the controller's tick, its spin
     (half a period) and the drive's whole cycle on one core: on the host of 2026-12-15 that
     fitted at 1 kHz (the drive 220-270 us of CPU a cycle), and was the default on 2 CPUs; on the
-    host of 2026-12-23 (AMD EPYC, the interpreter ~3x slower) the drive needs 450-770 us and
+    host of 2026-12-23 (AMD EPYC, the interpreter 1.7-3x slower) the drive needs 450-770 us and
     controller 700 us, more than the period, and 4 of 4 10 s sessions went SAFE (no position
     for 50 periods) where split completed 4 of 4 (docs/hil.md "Layout"); above 1 kHz one core
     never held both."""

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.timing.schema import HELD_BY, SCHEMA, compared, flatten, held_problem, value_at
+from tools.timing.schema import HELD_BY, HOST_FIGURES, SCHEMA, compared, flatten, held_problem, value_at
 
 MARGIN = 1.5
 FLOOR = 0.05
@@ -52,57 +52,54 @@ class BadInput(ValueError):
     """A baseline or option that cannot be checked against (exit code 2)."""
 
 
-def load_bench(path: str | Path) -> dict:
-    """A bench.json of this schema. :raises BadInput: one line naming the problem."""
+CHECK_SCHEMA = SCHEMA + "/check"
+TOLERANCES_SCHEMA = SCHEMA + "/tolerances"
+
+
+def _read(path: str | Path, schemas: tuple[str, ...]) -> dict:
+    """The JSON object in `path` if its `schema` is one of `schemas`.
+    :raises BadInput: one line naming the problem (unreadable, not JSON, another schema)."""
     try:
         doc = json.loads(Path(path).read_text())
     except OSError as e:
         raise BadInput(f"{path}: cannot read: {e.strerror}") from None
     except ValueError as e:
         raise BadInput(f"{path}: not JSON: {e}") from None
-    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
+    if not isinstance(doc, dict) or doc.get("schema") not in schemas:
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise BadInput(f"{path}: schema {got!r}, expected {SCHEMA!r}")
+        raise BadInput(f"{path}: schema {got!r}, expected {' or '.join(map(repr, schemas))}")
+    return doc
+
+
+def _problem_of(load):
+    """The option checks' form of a loader: why `path` is not accepted, or None (the message
+    without the path, which the option's error names)."""
+    def problem(path: str) -> str | None:
+        try:
+            load(path)
+        except BadInput as e:
+            return str(e).removeprefix(f"{path}: ")
+        return None
+    problem.__doc__ = f"Why `path` is not accepted by `{load.__name__}`, or None (the option checks' form)."
+    return problem
+
+
+def load_bench(path: str | Path) -> dict:
+    """A bench.json of this schema. :raises BadInput: one line naming the problem."""
+    doc = _read(path, (SCHEMA,))
     if doc.get("planted"):
         raise BadInput(f"{path}: a run with planted regressions ({doc['planted']}) is not a baseline")
     return doc
 
 
-CHECK_SCHEMA = SCHEMA + "/check"
-
-
 def load_table_input(path: str | Path) -> dict:
     """A bench.json (planted ones too: a table shows what was measured) or a check.json of this
     schema, for `--table`. :raises BadInput: one line naming the problem."""
-    try:
-        doc = json.loads(Path(path).read_text())
-    except OSError as e:
-        raise BadInput(f"{path}: cannot read: {e.strerror}") from None
-    except ValueError as e:
-        raise BadInput(f"{path}: not JSON: {e}") from None
-    if not isinstance(doc, dict) or doc.get("schema") not in (SCHEMA, CHECK_SCHEMA):
-        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise BadInput(f"{path}: schema {got!r}, expected {SCHEMA!r} or {CHECK_SCHEMA!r}")
-    return doc
+    return _read(path, (SCHEMA, CHECK_SCHEMA))
 
 
-def table_problem(path: str) -> str | None:
-    """Why `path` is not a `--table` input, or None (the option checks' form)."""
-    try:
-        load_table_input(path)
-    except BadInput as e:
-        return str(e).removeprefix(f"{path}: ")
-    return None
-
-
-def bench_problem(path: str) -> str | None:
-    """Why `path` is not a bench.json `load_bench` accepts, or None (the option checks' form:
-    the message without the path, which the option's error names)."""
-    try:
-        load_bench(path)
-    except BadInput as e:
-        return str(e).removeprefix(f"{path}: ")
-    return None
+bench_problem = _problem_of(load_bench)
+table_problem = _problem_of(load_table_input)
 
 
 def machine_problem(base: dict, here: dict, names: tuple[str, str] = ("there", "here")) -> str | None:
@@ -166,16 +163,7 @@ def load_tolerances(path: str | Path = TOLERANCES) -> dict[str, float]:
     path = Path(path)
     if path == TOLERANCES and not path.exists():
         return {}
-    try:
-        doc = json.loads(path.read_text())
-    except OSError as e:
-        raise BadInput(f"{path}: cannot read: {e.strerror}") from None
-    except ValueError as e:
-        raise BadInput(f"{path}: not JSON: {e}") from None
-    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA + "/tolerances":
-        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise BadInput(f"{path}: schema {got!r}, expected {SCHEMA + '/tolerances'!r}")
-    tols = doc.get("tolerances")
+    tols = _read(path, (TOLERANCES_SCHEMA,)).get("tolerances")
     bad = [k for k, v in tols.items() if not isinstance(v, (int, float)) or isinstance(v, bool) or not
            math.isfinite(v) or v < 0] if isinstance(tols, dict) else ["(not an object)"]
     if bad:
@@ -197,13 +185,7 @@ def tolerances_beside(baseline: str | Path) -> Path:
     return TOLERANCES
 
 
-def tolerances_problem(path: str) -> str | None:
-    """Why `path` is not a tolerances file `load_tolerances` accepts, or None (the option check's form)."""
-    try:
-        load_tolerances(path)
-    except BadInput as e:
-        return str(e).removeprefix(f"{path}: ")
-    return None
+tolerances_problem = _problem_of(load_tolerances)
 
 
 def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
@@ -299,9 +281,9 @@ def spread(runs: list[dict], names: list[str]) -> dict:
             too_noisy[key] = round(sp, 4)
         else:
             tolerances[key] = tol
-    return {"schema": SCHEMA + "/tolerances", "margin": MARGIN, "floor": FLOOR, "cap": CAP, "suites": suites,
+    return {"schema": TOLERANCES_SCHEMA, "margin": MARGIN, "floor": FLOOR, "cap": CAP, "suites": suites,
             "runs": [{"file": n, "created_unix_s": r.get("created_unix_s"),
-                      **{k: r.get("machine", {}).get(k) for k in ("steal_pct", "busy_pct", "loadavg_1min")}}
+                      **{k: r.get("machine", {}).get(k) for k in HOST_FIGURES}}
                      for n, r in zip(names, runs)],
             "tolerances": tolerances, "spread": spreads, "max_over_min": extremes, "too_noisy": too_noisy,
             "runs_with_figure": fewer}

@@ -171,6 +171,10 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+HOST_FIGURES = ("steal_pct", "busy_pct", "loadavg_1min")
+"""what a run records of the host it shared (`usage.host_figures`), beside every figure it judges"""
+
+
 def machine(host: dict | None = None) -> dict:
     """What ran the bench: CPU, cores, Python, numpy, kernel, and (given `usage.host_figures`
     of the run) the CPU steal and load during it."""
@@ -178,5 +182,5 @@ def machine(host: dict | None = None) -> dict:
            "implementation": platform.python_implementation(), "numpy": np.__version__,
            "kernel": platform.release(), "platform": platform.platform()}
     if host:
-        out.update({k: host[k] for k in ("steal_pct", "busy_pct", "loadavg_1min") if k in host})
+        out.update({k: host[k] for k in HOST_FIGURES if k in host})
     return out
