@@ -8,6 +8,8 @@ state; they are apart so that each idea is written once and can be read on its o
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from firmware_py.gainfile import GainFile
@@ -178,59 +180,107 @@ class LateCorrection:
 LINEAR, SIGN_ONE, PROJECTED_ONE, GENERIC = range(4)
 """how a kernel's step is laid out (`StepLayout.kind`)"""
 
+W_IN, ZETA, W_Y, OUT, SIGMA_OUT, NEXT, SIGMA, W_ZY, W_S = range(9)
+"""the fields of a step state (`StepLayout.states`): what the matvec reads (W_IN), the state
+zeta and the y slot in it, what the matvec writes (OUT: the other buffer) and the sigma it
+writes there, the states it can lead to (NEXT), this state's own sigma, and, for the generic
+layout only, [zeta; y] and the s slot"""
+
 
 class StepLayout:
     """How one step is computed, with as few numpy calls as the switching law allows.
 
     The step is zeta+ = Phi zeta + Gamma_y y + Gamma_s s, sigma = S [zeta; y]. Every numpy call
-    costs ~0.3-0.9 us of CPython dispatch here, far more than its arithmetic, so for one
+    costs ~0.4-0.7 us of CPython dispatch here, far more than its arithmetic, so for one
     switching variable (every method but the SMO's two) the law is written as the piecewise
-    linear map it is and folded into one stacked matvec over w = [zeta; y]:
+    linear map it is, and every piece is computed by one stacked matvec over w = [zeta; y; 1]:
 
-        sign       Q = [S; L]               -> [sigma | L w]; + Gamma_s or - Gamma_s by sigma's sign
-        projected  Q = [S; L; L + Gs S / w] -> [sigma | L w | the unsaturated zeta+]; saturated
-                                               (|sigma| > w): L w + Gamma_s or - Gamma_s instead
-        none       Q = L                    -> zeta+ directly (the linear method)
+        sign       Q = [S 0; L -Gs; L 0; L +Gs]          -> sigma, and zeta+ for s = -1, 0, +1
+        projected  Q = [S 0; L -Gs; L + Gs S / w 0; L +Gs] -> sigma, and zeta+ saturated low,
+                                                             unsaturated, saturated high
+        none       Q = [L 0]                             -> zeta+
 
-    with L = [Phi | Gamma_y]: one matvec and at most one add per step. The output of the matvec
-    lands in the other buffer right in front of its y slot, so the next step's w is contiguous
-    with no copy. `SwitchingLaw` stays the declaration of the law (the batch kernel, the late
+    with L = [Phi | Gamma_y]. The step then only picks, by sigma, which piece is the next state:
+    one matvec and no add. Each piece lands in the other buffer as a region [zeta+ | y | 1]
+    (Q writes 0 into the y slot and exactly 1 into the constant), so the next step's w is that
+    region, contiguous, with no copy; its y slot is filled by the next step. The matvec is
+    3.6x larger than one piece alone and costs the same: its dispatch, not its 250 multiplies,
+    is the price. `SwitchingLaw` stays the declaration of the law (the batch kernel, the late
     correction and the SMO's two variables use it as arrays); the piecewise form is its exact
     equivalent, up to the rounding of a different summation order (tests/test_kernels.py
     compares with a plain implementation of the law to 1e-12).
+
+    The SMO's two switching variables (GENERIC) are computed as written: sigma = S [zeta; y],
+    s = law(sigma), zeta+ = M [zeta; y; s].
     """
 
-    __slots__ = ("kind", "Q", "gs_pos", "gs_neg", "inv_w", "_nz", "_p", "_ns", "_head")
+    __slots__ = ("kind", "Q", "inv_w", "_nz", "_p", "_ns", "_regions")
 
     def __init__(self, M: np.ndarray, S: np.ndarray, nz: int, p: int, ns: int, law: str, switch: SwitchingLaw) -> None:
         L = M[:, : nz + p]
         self._nz, self._p, self._ns = nz, p, ns
-        gs = np.ascontiguousarray(M[:, nz + p :].sum(axis=1)) if ns == 1 else np.zeros(nz)
-        self.gs_pos, self.gs_neg = gs, np.ascontiguousarray(-gs)
         self.inv_w = 0.0
+        if ns > 1:
+            self.kind, self._regions = GENERIC, 1
+            self.Q = np.ascontiguousarray(M)
+            return
+        gs = M[:, nz + p :].sum(axis=1) if ns == 1 else np.zeros(nz)
         if ns == 0:
-            self.kind, Q, self._head = LINEAR, L, 0
-        elif ns > 1:
-            self.kind, Q, self._head = GENERIC, M, 0
+            self.kind, pieces = LINEAR, [(L, 0.0)]
         elif law == "sign":
-            self.kind, Q, self._head = SIGN_ONE, np.vstack([S, L]), 1
+            self.kind, pieces = SIGN_ONE, [(L, -1.0), (L, 0.0), (L, 1.0)]
         else:
             self.inv_w = float(switch.inverse_width[0])
-            self.kind, self._head = PROJECTED_ONE, 1 + nz
-            Q = np.vstack([S, L, L + np.outer(gs, S[0]) * self.inv_w])
-        self.Q = np.ascontiguousarray(Q)
+            self.kind = PROJECTED_ONE
+            pieces = [(L, -1.0), (L + np.outer(gs, S[0]) * self.inv_w, 0.0), (L, 1.0)]
+        n = nz + p + 1
+        rows = [np.hstack([S, np.zeros((ns, 1))])] if ns else []
+        for Lr, s in pieces:
+            region = np.zeros((n, n))
+            region[:nz, : nz + p] = Lr
+            region[:nz, -1] = s * gs
+            region[-1, -1] = 1.0  # the constant: 0 * w + 1 * 1, exactly 1
+            rows.append(region)
+        self._regions = len(pieces)
+        self.Q = np.ascontiguousarray(np.vstack(rows))
 
-    def buffer(self) -> tuple:
-        """One step buffer and its views: (buf, zeta, w_y, w_zy, w_s, sigma, out, base).
+    def states(self) -> list[list[Any]]:
+        """The step states of two buffers used in turn, the first state of buffer 0 first.
 
-        Generic: buf = [zeta | y | s], the matvec M buf writes the other buffer's zeta.
-        Fused: buf = [head | zeta | y], the matvec Q w_zy writes the other buffer's
-        [head | zeta]; head = [sigma] (sign) or [sigma | L w] (projected)."""
-        nz, p, ns, h = self._nz, self._p, self._ns, self._head
-        if self.kind == GENERIC:
-            b = np.zeros(nz + p + ns)
-            return (b, b[:nz], b[nz : nz + p], b[: nz + p], b[nz + p :], None, b[:nz], None)
-        b = np.zeros(h + nz + p)
-        zeta = b[h : h + nz]
-        base = b[ns : ns + nz] if self.kind == PROJECTED_ONE else zeta
-        return (b, zeta, b[h + nz :], b[h:], None, b[:ns], b[: h + nz], base)
+        A state is a list indexed by W_IN ... W_S. A step reads one state's W_IN and writes
+        the whole other buffer, whose states are the state's NEXT (by region: s = -1, the
+        middle piece, s = +1; one for the linear and generic layouts), so no output of the
+        matvec is ever one of its inputs."""
+        nz, p, ns, R = self._nz, self._p, self._ns, self._regions
+        by_buffer: list[tuple[np.ndarray, list[list[Any]]]] = []
+        for _ in range(2):
+            if self.kind == GENERIC:
+                b = np.zeros(nz + p + ns)
+                by_buffer.append((b, [[b, b[:nz], b[nz : nz + p], None, None, None, None, b[: nz + p], b[nz + p :]]]))
+                continue
+            n = nz + p + 1
+            b = np.zeros(ns + R * n)
+            sts: list[list[Any]] = []
+            for r in range(R):
+                o = ns + r * n
+                b[o + n - 1] = 1.0
+                sts.append([b[o : o + n], b[o : o + nz], b[o + nz : o + nz + p], None, None, None, b[:ns], None, None])
+            by_buffer.append((b, sts))
+        for i, (_, sts) in enumerate(by_buffer):
+            other, other_sts = by_buffer[i ^ 1]
+            for st in sts:
+                st[OUT] = other_sts[0][ZETA] if self.kind == GENERIC else other
+                st[SIGMA_OUT] = other[:ns]
+                st[NEXT] = other_sts
+        return by_buffer[0][1] + by_buffer[1][1]
+
+    @staticmethod
+    def clear(states: list[list[Any]]) -> None:
+        """Every buffer to zero, the constants of the fused layout to one."""
+        for st in states:
+            st[ZETA][:] = 0.0
+            st[W_Y][:] = 0.0
+            if st[W_S] is not None:
+                st[W_S][:] = 0.0
+            if st[SIGMA] is not None:
+                st[SIGMA][:] = 0.0

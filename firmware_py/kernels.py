@@ -25,8 +25,17 @@ import numpy as np
 from firmware_py.gainfile import GainFile
 from firmware_py.kernel_parts import (
     GENERIC,
+    NEXT,
+    OUT,
     PROJECTED_ONE,
+    SIGMA,
+    SIGMA_OUT,
     SIGN_ONE,
+    W_IN,
+    W_S,
+    W_Y,
+    W_ZY,
+    ZETA,
     LateCorrection,
     SetPoint,
     StepLayout,
@@ -39,7 +48,8 @@ DEFAULT_U_QUANTUM_V = 0.001
 
 
 _RINT_MAGIC = 6755399441055744.0
-_dot, _add, _subtract = np.dot, np.add, np.subtract
+_add, _subtract = np.add, np.subtract
+"""ufuncs take `out` positionally on the hot path: the keyword costs ~40 ns a call here"""
 
 
 class KernelConfigError(ValueError):
@@ -111,28 +121,28 @@ class SampledKernel:
         self._CT = np.ascontiguousarray(gf.C @ self._T_xhat)
         self._late = LateCorrection(d, nz, p, ns)
         self._s_used = np.zeros(ns)
+        self._y_pred_dev, self._y_pred = np.zeros(p), np.zeros(p)
         self._lay_out()
 
     def _lay_out(self, zeta: np.ndarray | None = None) -> None:
-        """The step's layout for the current switching law (`StepLayout`), its two buffers
-        (holding the state `zeta` if given) and the tuple the hot path reads (`_hot`)."""
-        nz = self.n_zeta
-        self._layout = lay = StepLayout(self._M, self._S, nz, self.n_y, self.n_s, self.switching, self._switch)
-        # Two buffers used in turn: the update of one writes the next state into the other,
-        # so no output of a ufunc is ever one of its inputs and no copy-back is needed.
-        self._bufs = [lay.buffer() for _ in range(2)]
-        self._cur = 0
+        """The step's layout for the current switching law (`StepLayout`), its states (holding
+        the state `zeta` if given) and the tuple the hot path reads (`_hot`)."""
+        self._layout = lay = StepLayout(self._M, self._S, self.n_zeta, self.n_y, self.n_s, self.switching, self._switch)
+        self._states = lay.states()
+        self._at = self._states[0]
+        """the state the next step reads (`kernel_parts.W_IN` ... `W_S`)"""
+        self._prev = self._states[-1]
+        """the state the last step read: the y it used (`correct_previous`, `last_y`)"""
         if zeta is not None:
-            self._bufs[0][1][:] = zeta
-        self.sigma = np.zeros(self.n_s) if lay.kind == GENERIC else self._bufs[0][5]
-        """the switching variable(s) of the last step (a view; do not write)"""
+            self._at[ZETA][:] = zeta
+        self._sigma_generic = np.zeros(self.n_s)
+        # bound `ndarray.dot`, not `np.dot`: the function goes through numpy's
+        # __array_function__ dispatch, ~0.24 us a call here (0.42 us against 0.65)
         self._hot = (
-            lay.Q,
-            lay.gs_pos,
-            lay.gs_neg,
-            lay.inv_w,
+            lay.Q.dot,
             lay.kind,
-            nz - 1,
+            lay.inv_w,
+            self.n_zeta - 1,
             self.u_max_v,
             self._u_inv_quantum,
             self.u,
@@ -142,12 +152,8 @@ class SampledKernel:
     # -- state handling (not on the hot path) -------------------------------------------------
     def reset(self, xhat0: np.ndarray | None = None, u0_v: float = 0.0) -> None:
         """Initial state (5.6: x_hat0 = 0, u0 = 0); x_hat0 in plant coordinates."""
-        for b in self._bufs:
-            b[0][:] = 0.0
-        if self._layout.kind == GENERIC:
-            self.sigma[:] = 0.0
-        else:
-            self.sigma = self._bufs[self._cur][5]
+        StepLayout.clear(self._states)
+        self._sigma_generic[:] = 0.0
         zeta = self.zeta
         if xhat0 is not None:
             T = self._T_xhat[:, : self.n_zeta - 1]
@@ -184,7 +190,7 @@ class SampledKernel:
         says, so after a step the command in the state is pinned to it. The observer then
         integrates the voltage actually applied, and when the law takes over again it starts
         from that voltage on the current estimate (bumpless). Allocation-free."""
-        self._bufs[self._cur][1][self.n_zeta - 1] = u_v - self._sp.u_r
+        self._at[ZETA][self.n_zeta - 1] = u_v - self._sp.u_r
         self.u[0] = u_v
 
     @property
@@ -195,28 +201,73 @@ class SampledKernel:
     @property
     def zeta(self) -> np.ndarray:
         """The controller state [states; u - u_r] (a view; do not write)."""
-        return self._bufs[self._cur][1]
+        return self._at[ZETA]
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """The switching variable(s) of the last step, shape (n_s,) (a view; do not write)."""
+        return self._sigma_generic if self._layout.kind == GENERIC else self._at[SIGMA]
 
     # -- the hot path ---------------------------------------------------------------------------
     def step(self, y: np.ndarray) -> np.ndarray:
         """One control period: y (2,) in metres, sampled at t_k -> the command (volts) for t_(k+1).
 
-        Returns `self.u`, the same (1,) buffer every call. Allocates nothing: two or three
-        numpy calls on preallocated buffers (`StepLayout`), and the saturation/quantization
-        of the one scalar in Python floats (from CPython's float free list, never the allocator).
-        """
-        _subtract(y, self._sp.y_r, out=self._bufs[self._cur][2])
-        return self._advance()
+        Returns `self.u`, the same (1,) buffer every call. Allocates nothing: two numpy calls
+        on preallocated buffers (the y deviation into the state's y slot, the matvec of
+        `StepLayout`), a choice of the next state by sigma, and the saturation and quantization
+        of the one scalar in Python floats (from CPython's float free list, never the
+        allocator). What it reads is bound once in `_hot`: an attribute lookup costs as much
+        as a numpy store."""
+        Q_dot, kind, inv_w, i, u_max, inv_q, u, sp = self._hot
+        at = self._at
+        _subtract(y, sp.y_r, at[W_Y])
+        sp.moved = False
+        self._prev = at
+        if kind == SIGN_ONE:
+            Q_dot(at[W_IN], at[OUT])
+            sv = at[SIGMA_OUT].item(0)
+            nxt = at[NEXT][2] if sv > 0.0 else at[NEXT][0] if sv < 0.0 else at[NEXT][1]
+        elif kind == PROJECTED_ONE:
+            Q_dot(at[W_IN], at[OUT])
+            x = at[SIGMA_OUT].item(0) * inv_w
+            nxt = at[NEXT][2] if x > 1.0 else at[NEXT][0] if x < -1.0 else at[NEXT][1]
+        elif kind == GENERIC:
+            sigma = self._sigma_generic
+            self._S.dot(at[W_ZY], sigma)
+            self._switch(sigma, at[W_S])
+            Q_dot(at[W_IN], at[OUT])
+            nxt = at[NEXT][0]
+        else:
+            Q_dot(at[W_IN], at[OUT])
+            nxt = at[NEXT][0]
+        self._at = nxt
+        # the actuator: saturate to the drive's limit and quantize to the bus resolution, so
+        # that the observer integrates exactly the voltage the drive applies
+        zeta_next = nxt[ZETA]
+        u_r = sp.u_r
+        v = zeta_next.item(i) + u_r
+        if v > u_max:
+            v = u_max
+        elif v < -u_max:
+            v = -u_max
+        if inv_q > 0.0:
+            # round half to even without creating an int (round() would allocate one):
+            # adding 1.5 * 2**52 leaves no fraction bits, so IEEE arithmetic rounds for us
+            v = ((v * inv_q + _RINT_MAGIC) - _RINT_MAGIC) / inv_q
+        u[0] = v
+        zeta_next[i] = v - u_r
+        return u
 
     def step_predicted(self) -> np.ndarray:
         """One control period without y_k (it has not arrived): the observer's own
-        prediction C x_hat(k|k-1) stands in for it, so the innovation is zero and the
-        observer runs open loop for this period instead of taking an old y for a new one.
-        If y_k comes later, `correct_previous(y_k)` makes the state what `step(y_k)` would
-        have made it. Returns `self.u`; allocation-free."""
-        b = self._bufs[self._cur]
-        np.dot(self._CT, b[1], out=b[2])
-        return self._advance()
+        prediction C x_hat(k|k-1) stands in for it, so the innovation is zero (to the rounding
+        of y_r + dy - y_r: 1e-16 of the set-point) and the observer runs open loop for this
+        period instead of taking an old y for a new one. If y_k comes later,
+        `correct_previous(y_k)` makes the state what `step(y_k)` would have made it. Returns
+        `self.u`; allocation-free."""
+        self._CT.dot(self._at[ZETA], self._y_pred_dev)
+        _add(self._y_pred_dev, self._sp.y_r, self._y_pred)
+        return self.step(self._y_pred)
 
     def correct_previous(self, y: np.ndarray) -> bool:
         """The late y_k (2,) m of the last step, which was `step_predicted` (or took a y
@@ -233,69 +284,19 @@ class SampledKernel:
         Allocation-free."""
         if self._sp.moved:
             return False
-        prev = self._bufs[self._cur ^ 1]
-        s_used = prev[4]
+        prev = self._prev
+        sigma = self.sigma
+        s_used = prev[W_S]
         if s_used is None:  # fused step: s is not stored, it is the law of the sigma it used
             s_used = self._s_used
-            self._switch(self.sigma, s_used)
-        zeta = self._bufs[self._cur][1]
-        self._late.apply(y, self._sp.y_r, prev[2], s_used, self.sigma, self._switch, zeta, self._zeta_tmp)
+            self._switch(sigma, s_used)
+        self._late.apply(y, self._sp.y_r, prev[W_Y], s_used, sigma, self._switch, self._at[ZETA], self._zeta_tmp)
         return True
 
     def last_y(self, out: np.ndarray) -> np.ndarray:
         """The y (2,) m the last step used (measured, or predicted, or corrected) into `out`."""
-        np.add(self._bufs[self._cur ^ 1][2], self._sp.y_r, out=out)
+        _add(self._prev[W_Y], self._sp.y_r, out)
         return out
-
-    def _advance(self) -> np.ndarray:
-        """The step from w = [zeta; y - y_r] of the current buffer (y part filled), laid out
-        by `StepLayout` (one matvec, at most one add, for one switching variable). What it
-        reads is bound once in `_hot`: an attribute lookup costs as much as a numpy store."""
-        Q, gs_pos, gs_neg, inv_w, kind, i, u_max, inv_q, u, sp = self._hot
-        cur = self._cur
-        b = self._bufs[cur]
-        cur ^= 1
-        self._cur = cur
-        nxt = self._bufs[cur]
-        sp.moved = False
-        zeta_next = nxt[1]
-        if kind == SIGN_ONE:
-            _dot(Q, b[3], out=nxt[6])
-            self.sigma = sig = nxt[5]
-            sv = sig.item(0)
-            if sv > 0.0:
-                _add(zeta_next, gs_pos, out=zeta_next)
-            elif sv < 0.0:
-                _add(zeta_next, gs_neg, out=zeta_next)
-        elif kind == PROJECTED_ONE:
-            _dot(Q, b[3], out=nxt[6])
-            self.sigma = sig = nxt[5]
-            x = sig.item(0) * inv_w
-            if x > 1.0:
-                _add(nxt[7], gs_pos, out=zeta_next)
-            elif x < -1.0:
-                _add(nxt[7], gs_neg, out=zeta_next)
-        elif kind == GENERIC:
-            _dot(self._S, b[3], out=self.sigma)
-            self._switch(self.sigma, b[4])
-            _dot(Q, b[0], out=zeta_next)
-        else:
-            _dot(Q, b[3], out=nxt[6])
-        # the actuator: saturate to the drive's limit and quantize to the bus resolution, so
-        # that the observer integrates exactly the voltage the drive applies
-        u_r = sp.u_r
-        v = zeta_next.item(i) + u_r
-        if v > u_max:
-            v = u_max
-        elif v < -u_max:
-            v = -u_max
-        if inv_q > 0.0:
-            # round half to even without creating an int (round() would allocate one):
-            # adding 1.5 * 2**52 leaves no fraction bits, so IEEE arithmetic rounds for us
-            v = ((v * inv_q + _RINT_MAGIC) - _RINT_MAGIC) / inv_q
-        u[0] = v
-        zeta_next[i] = v - u_r
-        return u
 
     def estimate(self) -> np.ndarray:
         """x_hat (5,) in plant coordinates (deviation + the set-point's x_r), into `self.xhat`.
@@ -303,8 +304,8 @@ class SampledKernel:
         For a kernel stepped at t_(k-1) this is the estimate for t_k (the observers are
         one-step predictors). Allocation-free; used by the logs, not by the control law.
         """
-        np.dot(self._T_xhat, self.zeta, out=self._xhat_dev)
-        np.add(self._xhat_dev, self._sp.x_r, out=self.xhat)
+        self._T_xhat.dot(self._at[ZETA], self._xhat_dev)
+        _add(self._xhat_dev, self._sp.x_r, self.xhat)
         return self.xhat
 
 

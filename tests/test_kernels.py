@@ -264,7 +264,7 @@ def test_a_late_measurement_makes_the_state_what_the_timely_one_would_have(files
             np.testing.assert_allclose(za[:-1], zb[:-1], rtol=1e-10, atol=1e-12)
             np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-10, atol=1e-12)
             # the same command from here on: b takes a's (the one the drive applied)
-            b._bufs[b._cur][1][-1] = za[-1]
+            b.zeta[-1] = za[-1]
         if i in late:
             a.step_predicted()
         else:

@@ -73,11 +73,11 @@ def _burn(n: int) -> None:
 
 
 def _plant_kernel(cls, factor: float, alloc: bool, patch) -> dict:
-    orig = cls._advance
+    orig = cls.step  # step_predicted steps through it too
     extra = [0]
 
-    def planted(self):
-        r = orig(self)
+    def planted(self, y):
+        r = orig(self, y)
         _burn(extra[0])
         if alloc:
             np.add(self.u, 0.0)  # the result is a fresh array: the forgotten out=
@@ -86,7 +86,7 @@ def _plant_kernel(cls, factor: float, alloc: bool, patch) -> dict:
     out: dict = {}
     if alloc:
         out["kernel_alloc"] = 1
-    patch(cls, "_advance", planted)
+    patch(cls, "step", planted)
     if factor != 1.0:
         base, t0, t32 = _step_ns(cls, [(orig, 0), (planted, 0), (planted, 32)], extra)
         per = (t32 - t0) / 32
@@ -104,20 +104,21 @@ def _step_ns(cls, variants: list, extra: list, reps: int = 41) -> list[float]:
     interleaved blocks (a slow phase of the host hits them alike)."""
     from tools.timing.kernel_suite import Y, kernel_for
 
-    saved = cls._advance
-    step = kernel_for("aem-dsmc", "sign").step
+    saved = cls.step
+    k = kernel_for("aem-dsmc", "sign")
     times: list[list[float]] = [[] for _ in variants]
     try:
         for _ in range(reps):
             for i, (advance, n) in enumerate(variants):
-                cls._advance, extra[0] = advance, n
+                cls.step, extra[0] = advance, n
+                step = k.step
                 t0 = time.perf_counter_ns()
                 for _ in itertools.repeat(None, 200):
                     step(Y)
                 times[i].append((time.perf_counter_ns() - t0) / 200)
         return [statistics.median(t) for t in times]
     finally:
-        cls._advance = saved
+        cls.step = saved
 
 
 def _plant_tick(cls, tick: dict, patch) -> None:
