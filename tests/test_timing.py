@@ -386,6 +386,11 @@ def test_check_judges_ratios_to_the_calibration_and_counts_exactly():
     res = compare(base, run(1000.0, 100.0, 8), ["kernel"], {}, [("*", 0.1)])
     assert [(r["key"], r["baseline"], r["now"]) for r in res["regressions"]] == [
         ("kernel.aem-dsmc/sign.alloc_bytes_per_step", 0, 8)]
+    # faster beyond the tolerance: passed, and named as an improvement (the baseline is stale)
+    res = compare(base, run(800.0, 100.0, 0), ["kernel"], {}, [("*", 0.1)])
+    assert res["passed"] and [(r["key"], r["ratio"]) for r in res["improvements"]] == [
+        ("kernel.aem-dsmc/sign.step_ns.p50", 0.8)]
+    assert compare(base, run(950.0, 100.0, 0), ["kernel"], {}, [("*", 0.1)])["improvements"] == []
     # no tolerance anywhere: the ratio figure is listed as not judged, the count still is
     res = compare(base, run(5000.0, 100.0, 0), ["kernel"], {}, [])
     assert res["passed"] and "kernel.aem-dsmc/sign.step_ns.p50" in res["noise"]["unjudged"]

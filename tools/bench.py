@@ -294,6 +294,11 @@ def run(args: argparse.Namespace) -> int:
     for r in res["regressions"]:
         ratio = f"ratio {r['ratio']} > 1 + {r['tolerance']}" if r["ratio"] is not None else "counts differ"
         print(f"REGRESSION {r['key']}: baseline {r['baseline']}, now {r['now']} ({ratio})")
+    if res["improvements"]:
+        best = sorted(res["improvements"], key=lambda r: r["ratio"])
+        print(f"NOTE: {len(best)} figures better than the baseline beyond their tolerance, a stale baseline for them "
+              f"(a regression back to it would pass): " + ", ".join(f"{r['key']} {r['ratio']}" for r in best[:5])
+              + "; regenerate the baseline (README: Tolerances, and the committed baseline)")
     n = res["noise"]
     print(f"dsmc bench --check: {'passed' if res['passed'] else 'FAILED'}: {len(res['regressions'])} regressions of "
           f"{n['judged']} figures judged ({len(n['unjudged'])} not judged), {len(attempts)} attempts; calibration "

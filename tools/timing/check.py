@@ -190,9 +190,13 @@ tolerances_problem = _problem_of(load_tolerances)
 
 def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
             given: list[tuple[str, float]]) -> dict:
-    """check.json's document: {passed, regressions, noise}."""
+    """check.json's document: {passed, regressions, improvements, noise}.
+
+    An improvement is a figure better than the baseline by more than its tolerance
+    (ratio < 1 / (1 + tolerance)): it does not fail the check, but it says the baseline is
+    stale for that figure, since a later regression back to the baseline's value would pass."""
     b_figs, n_figs = compared(base, suites), compared(now, suites)
-    regressions, judged, unjudged = [], 0, {}
+    regressions, improvements, judged, unjudged = [], [], 0, {}
     worst: dict = {}
     for key, (fig, bval) in sorted(b_figs.items()):
         nval = n_figs.get(key, (None, None))[1]
@@ -223,6 +227,8 @@ def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
         worst[key] = round(r, 4)
         if r > 1.0 + tol:
             regressions.append({"key": key, "baseline": bval, "now": nval, "ratio": round(r, 4), "tolerance": tol})
+        elif r * (1.0 + tol) < 1.0:
+            improvements.append({"key": key, "baseline": bval, "now": nval, "ratio": round(r, 4), "tolerance": tol})
     noise = {
         "calibration_now_over_baseline": {
             n: round(calibration_of(now, n) / calibration_of(base, n), 4) for n in ("python", "numpy")
@@ -234,7 +240,8 @@ def compare(base: dict, now: dict, suites: list[str], derived: dict[str, float],
         "judged": judged, "unjudged": unjudged,
         "largest_ratios": dict(sorted(worst.items(), key=lambda kv: -kv[1])[:10]),
     }
-    return {"passed": not regressions, "suites": suites, "regressions": regressions, "noise": noise}
+    return {"passed": not regressions, "suites": suites, "regressions": regressions, "improvements": improvements,
+            "noise": noise}
 
 
 def _common_suite(key: str, docs) -> str:
