@@ -563,16 +563,50 @@ def test_bench_table_of_check_verdicts_gives_one_row_each_with_its_host(tmp_path
 @pytest.mark.parametrize("suffix", ["", "-amd-epyc"])
 def test_each_committed_baseline_and_its_tolerances_are_what_their_runs_make(suffix):
     """One machine's pair, made by one `--spread` command of the runs it names: derived again
-    from those committed runs, equal figure for figure (a hand edit or a run gone missing fails)."""
+    from those committed runs, equal figure for figure (a hand edit or a run gone missing fails).
+    The tolerances take every sitting's runs, the baseline the newest sitting's."""
     from tools.timing import check as chk
 
     base_path = ROOT / "tools" / f"bench_baseline{suffix}.json"
     tol_path = chk.tolerances_beside(base_path)
     assert tol_path.name == f"bench_tolerances{suffix}.json"
     base, tol = json.loads(base_path.read_text()), json.loads(tol_path.read_text())
-    names = [m["file"] for m in base["merged_from"]]
-    assert names == [r["file"] for r in tol["runs"]]
+    names = [r["file"] for r in tol["runs"]]
     runs = [chk.load_bench(ROOT / n) for n in names]
     assert len({(r["machine"]["cpu_model"], r["machine"]["cores"]) for r in runs}) == 1
     assert json.loads(json.dumps(chk.spread(runs, names))) == tol
-    assert json.loads(json.dumps(chk.merged_baseline(runs, names))) == base
+    b_runs, b_names = chk.newest_sitting(runs, names)
+    assert [m["file"] for m in base["merged_from"]] == b_names
+    assert json.loads(json.dumps(chk.merged_baseline(b_runs, b_names))) == base
+
+
+def test_tolerances_take_the_widest_sitting_and_the_baseline_the_newest():
+    """Two sittings whose code differs by 30 %: within each the step spreads by a few percent,
+    so the tolerance is the wider sitting's (not the spread of both pooled), and the baseline is
+    the newer code's; a sitting of fewer than MIN_RUNS runs is left out, and none at all is refused."""
+    from tools.timing import check as chk
+
+    def run(t_s, step_ns):
+        return {"schema": "dsmc-bench/1", "created_unix_s": t_s, "machine": {"cpu_model": "x", "cores": 2},
+                "config": {"suites": ["calibration", "kernel"]},
+                "calibration": {"numpy_ns": {"p50": 100.0}, "python_ns": {"p50": 100.0}},
+                "kernel": {"aem-dsmc/sign": {"step_ns": {"p50": step_ns}, "alloc_bytes_per_step": 0}}}
+
+    key = "kernel.aem-dsmc/sign.step_ns.p50"
+    old = [run(1000.0 + 60 * i, 1000.0 * (1 + 0.02 * i)) for i in range(5)]
+    new = [run(90000.0 + 60 * i, 700.0 * (1 + 0.04 * i)) for i in range(5)]  # 24 h later, 30 % faster
+    names = [f"old-{i}" for i in range(5)] + [f"new-{i}" for i in range(5)]
+    assert chk.sittings(old + new) == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]
+    tol = chk.spread(old + new, names)
+    alone_old, alone_new = (chk.spread(r, n)["tolerances"][key] for r, n in ((old, names[:5]), (new, names[5:])))
+    pooled = chk._spread_within(old + new, ["calibration", "kernel"])
+    assert alone_old == 0.1 and alone_new == 0.19 and tol["tolerances"][key] == alone_new
+    assert key in pooled["too_noisy"] or pooled["tolerances"][key] > 0.5
+    assert [s["used"] for s in tol["sittings"]] == [True, True]
+    b_runs, b_names = chk.newest_sitting(old + new, names)
+    assert b_names == names[5:]
+    assert chk.merged_baseline(b_runs, b_names)["kernel"]["aem-dsmc/sign"]["step_ns"]["p50"] == 756.0
+    few = chk.spread(old + new[:2], names[:7])
+    assert [s["used"] for s in few["sittings"]] == [True, False] and few["tolerances"][key] == alone_old
+    with pytest.raises(chk.BadInput, match="no sitting has 5 runs"):
+        chk.spread(old[:2] + new[:2], names[:4])

@@ -330,7 +330,13 @@ def _table(opts: BenchOptions) -> int:
 def _spread(opts: BenchOptions) -> int:
     runs = [chk.load_bench(p) for p in opts.spread]
     names = [str(p) for p in opts.spread]
-    doc = chk.spread(runs, names)
+    try:
+        doc = chk.spread(runs, names)
+    except chk.BadInput as e:
+        print(f"dsmc bench: error: {e}", file=sys.stderr)
+        return 2
+    for i, st in enumerate(doc.get("sittings", [])):
+        print(f"  sitting {i + 1}: {len(st['runs'])} runs{'' if st['used'] else f' (fewer than {chk.MIN_RUNS}: left out)'}")
     for key, sp in doc["spread"].items():
         tol = doc["tolerances"].get(key)
         print(f"  {key:60s} P90/P10 {100 * sp:6.1f} %  max/min {100 * doc['max_over_min'][key]:6.1f} %  "
@@ -339,8 +345,11 @@ def _spread(opts: BenchOptions) -> int:
         Path(opts.write).write_text(json.dumps(doc, indent=1) + "\n")
         print(f"wrote {opts.write}")
     if opts.write_baseline:
-        Path(opts.write_baseline).write_text(json.dumps(chk.merged_baseline(runs, names), indent=1) + "\n")
-        print(f"wrote {opts.write_baseline} (the median of {len(runs)} runs)")
+        b_runs, b_names = chk.newest_sitting(runs, names)
+        Path(opts.write_baseline).write_text(json.dumps(chk.merged_baseline(b_runs, b_names), indent=1) + "\n")
+        of = f"the median of {len(b_runs)} runs" + (f", the newest of {len(doc['sittings'])} sittings"
+                                                     if "sittings" in doc else "")
+        print(f"wrote {opts.write_baseline} ({of})")
     return 0
 
 

@@ -262,21 +262,80 @@ def _unheld(key: str, base: dict, now: dict, held: str) -> str | None:
     return None
 
 
+SITTING_GAP_S = 3600.0
+"""runs further apart than this (by `created_unix_s`) are of different sittings (`sittings`)"""
+
+
+def sittings(runs: list[dict]) -> list[list[int]]:
+    """The runs' indices by sitting, oldest sitting first: runs in time order, a new sitting
+    where two runs are more than SITTING_GAP_S apart. Within a sitting the code and the host's
+    regime are one; between sittings the code may have changed (a faster step moves the
+    kernel's figures by more than the tolerances), so spreads are taken within a sitting."""
+    order = sorted(range(len(runs)), key=lambda i: runs[i].get("created_unix_s") or 0.0)
+    out: list[list[int]] = []
+    last = None
+    for i in order:
+        t = runs[i].get("created_unix_s") or 0.0
+        if last is None or t - last > SITTING_GAP_S:
+            out.append([])
+        out[-1].append(i)
+        last = t
+    return out
+
+
+def newest_sitting(runs: list[dict], names: list[str]) -> tuple[list[dict], list[str]]:
+    """The runs (and names) of the newest sitting, in the order given: what a baseline is the
+    median of (the code as it is now), while its tolerances take every sitting's spread."""
+    keep = set(sittings(runs)[-1])
+    return [r for i, r in enumerate(runs) if i in keep], [n for i, n in enumerate(names) if i in keep]
+
+
 def spread(runs: list[dict], names: list[str]) -> dict:
-    """The tolerances document from runs of the same suites (module doc)."""
+    """The tolerances document from runs of the same suites (module doc). Runs of several
+    sittings (`sittings`, each of at least MIN_RUNS runs; fewer are listed and left out): each
+    figure's spread within each sitting, and the largest of them sets its tolerance (too noisy
+    in one sitting is too noisy)."""
     suites = sorted(set.intersection(*(set(r.get("config", {}).get("suites", [])) for r in runs)))
+    groups = sittings(runs)
+    used = [g for g in groups if len(g) >= MIN_RUNS] if len(groups) > 1 else groups
+    if not used:
+        raise BadInput(f"--spread: no sitting has {MIN_RUNS} runs (sittings of {[len(g) for g in groups]} runs, "
+                       f"a sitting ends where runs are more than {SITTING_GAP_S:g} s apart)")
+    parts = [_spread_within([runs[i] for i in g], suites) for g in used]
+    tolerances, too_noisy, spreads, extremes, fewer = {}, {}, {}, {}, {}
+    for key in sorted({k for p in parts for k in p["spread"]}):
+        have = [p for p in parts if key in p["spread"]]
+        widest = max(have, key=lambda p: p["spread"][key])
+        spreads[key], extremes[key] = widest["spread"][key], widest["max_over_min"][key]
+        if any(key in p["too_noisy"] for p in have):
+            too_noisy[key] = max(p["too_noisy"].get(key, 0.0) for p in have)
+        else:
+            tolerances[key] = max(p["tolerances"][key] for p in have)
+    n_used = sum(len(g) for g in used)
+    for key in sorted({k for p in parts for k in p["counts"]}):
+        n = sum(p["counts"].get(key, 0) for p in parts)
+        if n < n_used:
+            fewer[key] = n
+    doc = {"schema": TOLERANCES_SCHEMA, "margin": MARGIN, "floor": FLOOR, "cap": CAP, "suites": suites,
+           "runs": [{"file": n, "created_unix_s": r.get("created_unix_s"),
+                     **{k: r.get("machine", {}).get(k) for k in HOST_FIGURES}}
+                    for n, r in zip(names, runs)],
+           "tolerances": tolerances, "spread": spreads, "max_over_min": extremes, "too_noisy": too_noisy,
+           "runs_with_figure": fewer}
+    if len(groups) > 1:
+        doc["sittings"] = [{"runs": [names[i] for i in sorted(g)], "used": g in used} for g in groups]
+    return doc
+
+
+def _spread_within(runs: list[dict], suites: list[str]) -> dict:
+    """One sitting's spread of each figure (value / calibration), and the tolerance it makes."""
     values: dict[str, list[float]] = {}
-    figs: dict = {}
     for r in runs:
         for key, (fig, v) in compared(r, suites).items():
             if fig.compare in ("lower", "higher") and v and not (fig.held and held_problem(r, key)):
                 values.setdefault(key, []).append(v / calibration_of(r, fig.norm, _common_suite(key, runs)))
-                figs[key] = fig
     tolerances, too_noisy, spreads, extremes = {}, {}, {}, {}
-    fewer: dict[str, int] = {}
     for key, vs in sorted(values.items()):
-        if len(vs) < len(runs):
-            fewer[key] = len(vs)
         if len(vs) < min(MIN_RUNS, len(runs)):
             continue
         p10, p90 = np.percentile(vs, [10, 90])
@@ -288,12 +347,8 @@ def spread(runs: list[dict], names: list[str]) -> dict:
             too_noisy[key] = round(sp, 4)
         else:
             tolerances[key] = tol
-    return {"schema": TOLERANCES_SCHEMA, "margin": MARGIN, "floor": FLOOR, "cap": CAP, "suites": suites,
-            "runs": [{"file": n, "created_unix_s": r.get("created_unix_s"),
-                      **{k: r.get("machine", {}).get(k) for k in HOST_FIGURES}}
-                     for n, r in zip(names, runs)],
-            "tolerances": tolerances, "spread": spreads, "max_over_min": extremes, "too_noisy": too_noisy,
-            "runs_with_figure": fewer}
+    return {"tolerances": tolerances, "spread": spreads, "max_over_min": extremes, "too_noisy": too_noisy,
+            "counts": {k: len(vs) for k, vs in values.items()}}
 
 
 def merged_baseline(runs: list[dict], names: list[str]) -> dict:
