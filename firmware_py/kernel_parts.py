@@ -204,11 +204,12 @@ class StepLayout:
     one matvec and no add. Each piece lands in the other buffer as a region [zeta+ | y | 1]
     (Q writes 0 into the y slot and exactly 1 into the constant), so the next step's w is that
     region, contiguous, with no copy; its y slot is filled by the next step. The matvec is
-    3.6x larger than one piece alone and costs the same: its dispatch, not its 250 multiplies,
-    is the price. `SwitchingLaw` stays the declaration of the law (the batch kernel, the late
-    correction and the SMO's two variables use it as arrays); the piecewise form is its exact
-    equivalent, up to the rounding of a different summation order (tests/test_kernels.py
-    compares with a plain implementation of the law to 1e-12).
+    28 x 9 for sign and projected, against 7 x 8 for sigma and one piece, and costs 60 ns more
+    (0.47 against 0.41 us here): its dispatch, not its 252 multiplies, is the price.
+    `SwitchingLaw` stays the declaration of the law (the batch kernel, the late correction and
+    the SMO's two variables use it as arrays); the piecewise form is its exact equivalent, up
+    to the rounding of a different summation order (tests/test_kernels.py compares with a plain
+    implementation of the law to 1e-12).
 
     The SMO's two switching variables (GENERIC) are computed as written: sigma = S [zeta; y],
     s = law(sigma), zeta+ = M [zeta; y; s].
