@@ -183,8 +183,8 @@ LINEAR, SIGN_ONE, PROJECTED_ONE, GENERIC = range(4)
 W_IN, ZETA, W_Y, OUT, SIGMA_OUT, NEXT, SIGMA, W_ZY, W_S = range(9)
 """the fields of a step state (`StepLayout.states`): what the matvec reads (W_IN), the state
 zeta and the y slot in it, what the matvec writes (OUT: the other buffer) and the sigma it
-writes there, the states it can lead to (NEXT), this state's own sigma, and, for the generic
-layout only, [zeta; y] and the s slot"""
+writes there, the states it can lead to (NEXT), the sigma of the step that made this state
+(SIGMA), and, for the generic layout only, [zeta; y] and the s slot"""
 
 
 class StepLayout:
@@ -254,10 +254,11 @@ class StepLayout:
         matvec is ever one of its inputs."""
         nz, p, ns, R = self._nz, self._p, self._ns, self._regions
         by_buffer: list[tuple[np.ndarray, list[list[Any]]]] = []
+        sigma = np.zeros(ns)  # the generic layout's sigma: not in its buffers, one for both
         for _ in range(2):
             if self.kind == GENERIC:
                 b = np.zeros(nz + p + ns)
-                by_buffer.append((b, [[b, b[:nz], b[nz : nz + p], None, None, None, None, b[: nz + p], b[nz + p :]]]))
+                by_buffer.append((b, [[b, b[:nz], b[nz : nz + p], None, None, None, sigma, b[: nz + p], b[nz + p :]]]))
                 continue
             n = nz + p + 1
             b = np.zeros(ns + R * n)
@@ -271,7 +272,7 @@ class StepLayout:
             other, other_sts = by_buffer[i ^ 1]
             for st in sts:
                 st[OUT] = other_sts[0][ZETA] if self.kind == GENERIC else other
-                st[SIGMA_OUT] = other[:ns]
+                st[SIGMA_OUT] = other_sts[0][SIGMA]  # the next states' sigma, bound for the hot path
                 st[NEXT] = other_sts
         return by_buffer[0][1] + by_buffer[1][1]
 
@@ -281,7 +282,6 @@ class StepLayout:
         for st in states:
             st[ZETA][:] = 0.0
             st[W_Y][:] = 0.0
+            st[SIGMA][:] = 0.0
             if st[W_S] is not None:
                 st[W_S][:] = 0.0
-            if st[SIGMA] is not None:
-                st[SIGMA][:] = 0.0

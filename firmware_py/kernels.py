@@ -121,7 +121,6 @@ class SampledKernel:
         self._CT = np.ascontiguousarray(gf.C @ self._T_xhat)
         self._late = LateCorrection(d, nz, p, ns)
         self._s_used = np.zeros(ns)
-        self._y_pred_dev, self._y_pred = np.zeros(p), np.zeros(p)
         self._lay_out()
 
     def _lay_out(self, zeta: np.ndarray | None = None) -> None:
@@ -135,7 +134,6 @@ class SampledKernel:
         """the state the last step read: the y it used (`correct_previous`, `last_y`)"""
         if zeta is not None:
             self._at[ZETA][:] = zeta
-        self._sigma_generic = np.zeros(self.n_s)
         # bound `ndarray.dot`, not `np.dot`: the function goes through numpy's
         # __array_function__ dispatch, ~0.24 us a call here (0.42 us against 0.65)
         self._hot = (
@@ -153,7 +151,6 @@ class SampledKernel:
     def reset(self, xhat0: np.ndarray | None = None, u0_v: float = 0.0) -> None:
         """Initial state (5.6: x_hat0 = 0, u0 = 0); x_hat0 in plant coordinates."""
         StepLayout.clear(self._states)
-        self._sigma_generic[:] = 0.0
         zeta = self.zeta
         if xhat0 is not None:
             T = self._T_xhat[:, : self.n_zeta - 1]
@@ -206,11 +203,12 @@ class SampledKernel:
     @property
     def sigma(self) -> np.ndarray:
         """The switching variable(s) of the last step, shape (n_s,) (a view; do not write)."""
-        return self._sigma_generic if self._layout.kind == GENERIC else self._at[SIGMA]
+        return self._at[SIGMA]
 
     # -- the hot path ---------------------------------------------------------------------------
-    def step(self, y: np.ndarray) -> np.ndarray:
-        """One control period: y (2,) in metres, sampled at t_k -> the command (volts) for t_(k+1).
+    def step(self, y: np.ndarray | None) -> np.ndarray:
+        """One control period: y (2,) in metres, sampled at t_k -> the command (volts) for t_(k+1);
+        None when y_k has not come (`step_predicted`).
 
         Returns `self.u`, the same (1,) buffer every call. Allocates nothing: two numpy calls
         on preallocated buffers (the y deviation into the state's y slot, the matvec of
@@ -220,7 +218,10 @@ class SampledKernel:
         as a numpy store."""
         Q_dot, kind, inv_w, i, u_max, inv_q, u, sp = self._hot
         at = self._at
-        _subtract(y, sp.y_r, at[W_Y])
+        if y is None:  # the observer's own output estimate, in deviations: zero innovation
+            self._CT.dot(at[ZETA], at[W_Y])
+        else:
+            _subtract(y, sp.y_r, at[W_Y])
         sp.moved = False
         self._prev = at
         if kind == SIGN_ONE:
@@ -232,7 +233,7 @@ class SampledKernel:
             x = at[SIGMA_OUT].item(0) * inv_w
             nxt = at[NEXT][2] if x > 1.0 else at[NEXT][0] if x < -1.0 else at[NEXT][1]
         elif kind == GENERIC:
-            sigma = self._sigma_generic
+            sigma = at[SIGMA]
             self._S.dot(at[W_ZY], sigma)
             self._switch(sigma, at[W_S])
             Q_dot(at[W_IN], at[OUT])
@@ -260,14 +261,11 @@ class SampledKernel:
 
     def step_predicted(self) -> np.ndarray:
         """One control period without y_k (it has not arrived): the observer's own
-        prediction C x_hat(k|k-1) stands in for it, so the innovation is zero (to the rounding
-        of y_r + dy - y_r: 1e-16 of the set-point) and the observer runs open loop for this
-        period instead of taking an old y for a new one. If y_k comes later,
-        `correct_previous(y_k)` makes the state what `step(y_k)` would have made it. Returns
-        `self.u`; allocation-free."""
-        self._CT.dot(self._at[ZETA], self._y_pred_dev)
-        _add(self._y_pred_dev, self._sp.y_r, self._y_pred)
-        return self.step(self._y_pred)
+        prediction C x_hat(k|k-1) stands in for it, so the innovation is zero and the
+        observer runs open loop for this period instead of taking an old y for a new one.
+        If y_k comes later, `correct_previous(y_k)` makes the state what `step(y_k)` would
+        have made it. Returns `self.u`; allocation-free."""
+        return self.step(None)
 
     def correct_previous(self, y: np.ndarray) -> bool:
         """The late y_k (2,) m of the last step, which was `step_predicted` (or took a y
