@@ -69,4 +69,25 @@ def test_the_bench_prints_and_tables_the_interval():
     lo, hi = r["ci95"]["p99"]
     assert line.startswith("loop.1000 firmware lateness over spin_python, 12 turns: p99 ")
     assert f"(95 % {lo:.3g}-{hi:.3g})" in line
-    assert f"({lo:.3g}-{hi:.3g})" in loop_table([doc], ["run"])
+    tm = r["turn_median"]
+    assert line.endswith(f"typical turn p99 {tm['p99']:.3g}, p99.9 {tm['p999']:.3g}")
+    table = loop_table([doc], ["run"])
+    assert f"({lo:.3g}-{hi:.3g})" in table
+    assert table.splitlines()[-1].endswith(f"| {tm['p99']:.3g} / {tm['p999']:.3g} |")
+
+
+def test_the_typical_turn_ignores_a_stalled_turn_and_sees_a_later_loop():
+    """A slow phase on one turn of either loop swings the pooled p99.9 ratio; the median
+    over the turns of the per-turn ratio stays near 1. A loop later in every tick is later in
+    every turn, and the typical turn shows it as the pooled ratio does."""
+    rng = np.random.default_rng(6)
+    for fw_stall, ref_stall in ((None, 7), (3, None)):
+        fw, ref = _turns(rng, 1000, 10, 20, stall_round=fw_stall), _turns(rng, 1000, 10, 20, stall_round=ref_stall)
+        r = lateness_ratio(fw, ref)
+        assert r["p999"] > 5 or r["p999"] < 0.2, r                 # the pooled p99.9 is the phase's
+        for q in ("p50", "p99", "p999"):
+            assert 0.7 < r["turn_median"][q] < 1.4, (q, r)
+    r = lateness_ratio(_turns(rng, 1000, 20, 20), _turns(rng, 1000, 10, 20))
+    assert 1.7 < r["turn_median"]["p99"] < 2.3, r
+    few = MIN_ROUNDS - 1
+    assert lateness_ratio(_turns(rng, 500, 10, few), _turns(rng, 500, 10, few))["turn_median"] is None

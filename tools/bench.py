@@ -211,7 +211,7 @@ def measure(cfg: dict, out: Path) -> dict:
 
 def ratio_lines(doc: dict) -> list[str]:
     """The firmware loop's lateness over each bare loop's, per rate, with the interval over the
-    turns where there were enough of them (tools/timing/ratios.py)."""
+    turns and the typical turn's where there were enough of them (tools/timing/ratios.py)."""
     out = []
     loop = doc.get("loop") if isinstance(doc.get("loop"), dict) else {}
     for rate, per in loop.items():
@@ -225,6 +225,9 @@ def ratio_lines(doc: dict) -> list[str]:
             ci = r.get("ci95") or {}
             parts = [f"{name} {r[q]:.3g}" + (f" (95 % {ci[q][0]:.3g}-{ci[q][1]:.3g})" if q in ci else "")
                      for q, name in (("p99", "p99"), ("p999", "p99.9")) if r.get(q) is not None]
+            tm = r.get("turn_median") or {}
+            if tm.get("p99") is not None and tm.get("p999") is not None:
+                parts.append(f"typical turn p99 {tm['p99']:.3g}, p99.9 {tm['p999']:.3g}")
             out.append(f"loop.{rate} firmware lateness over {ref}, {r['rounds']} turns: {', '.join(parts)}")
     return out
 

@@ -13,6 +13,16 @@ above a target, the firmware really is later than the target allows, whatever th
 
 With fewer than MIN_ROUNDS rounds no interval is given: two turns of each loop (the
 default) do not make one.
+
+Why a typical turn beside the pooled ratio: on a quiet host the bare loops' own lateness is a
+clock read (AMD EPYC, 2026-12-24: p99 0.10-0.19 us in a turn of 1000 ticks, the firmware's
+0.09-0.16), and a slow phase of the host that makes 1 % of one turn's ticks a few us late sets
+that loop's pooled p99 of 20 turns by itself. In 10 runs of 20 turns the pooled ratio met the
+target in 6 and swung from 0.006 to 103; which loop the phase fell on decided it. `turn_median`
+is the median over the turns of the firmware's percentile in a turn over the bare loop's in
+the same round: a loop that is later in every tick (a regression) is later in every turn and
+moves it, a phase on a few turns does not. It does not replace the pooled ratio: a delay
+rarer than once a turn hides from it and shows in the pooled p99.9.
 """
 from __future__ import annotations
 
@@ -34,10 +44,11 @@ def _pooled_percentiles(rounds: list[np.ndarray], pick: np.ndarray) -> np.ndarra
 
 def lateness_ratio(firmware: dict[int, np.ndarray], reference: dict[int, np.ndarray]) -> dict:
     """{p50, p99, p999}: the firmware's pooled lateness percentile over the reference loop's,
-    and `ci95` {p50: [lo, hi], ...} over the rounds both ran (None below MIN_ROUNDS), with
-    `rounds`. `firmware` and `reference` map a round's index to its lateness values (ns)."""
+    `ci95` {p50: [lo, hi], ...} over the rounds both ran and `turn_median` {p50, ...} (both None
+    below MIN_ROUNDS), with `rounds`. `firmware` and `reference` map a round's index to its
+    lateness values (ns)."""
     common = sorted(set(firmware) & set(reference))
-    out: dict = {k: None for k, _ in PERCENTILES} | {"ci95": None, "rounds": len(common)}
+    out: dict = {k: None for k, _ in PERCENTILES} | {"ci95": None, "turn_median": None, "rounds": len(common)}
     if not common:
         return out
     fw = [np.asarray(firmware[r], np.float64) for r in common]
@@ -50,6 +61,7 @@ def lateness_ratio(firmware: dict[int, np.ndarray], reference: dict[int, np.ndar
         out[k] = round(float(a / b), 3) if b > 0 else None
     if len(common) < MIN_ROUNDS:
         return out
+    out["turn_median"] = _turn_median(fw, ref)
     rng = np.random.default_rng(SEED)
     draws = np.empty((DRAWS, len(PERCENTILES)))
     for i in range(DRAWS):
@@ -58,4 +70,18 @@ def lateness_ratio(firmware: dict[int, np.ndarray], reference: dict[int, np.ndar
         draws[i] = _pooled_percentiles(fw, pick) / np.where(b > 0, b, np.nan)
     lo, hi = np.nanpercentile(draws, [2.5, 97.5], axis=0)
     out["ci95"] = {k: [round(float(a), 3), round(float(b), 3)] for (k, _), a, b in zip(PERCENTILES, lo, hi)}
+    return out
+
+
+def _turn_median(fw: list[np.ndarray], ref: list[np.ndarray]) -> dict:
+    """{p50, p99, p999}: the median over the rounds of the firmware's percentile in its turn over
+    the reference's in the same round (module doc: why), over the rounds where the reference's
+    is above 0; None where none is."""
+    qs = [q for _, q in PERCENTILES]
+    num = np.array([np.percentile(a, qs) for a in fw])
+    den = np.array([np.percentile(b, qs) for b in ref])
+    out: dict = {}
+    for j, (k, _) in enumerate(PERCENTILES):
+        held = den[:, j] > 0
+        out[k] = round(float(np.median(num[held, j] / den[held, j])), 3) if held.any() else None
     return out
