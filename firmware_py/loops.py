@@ -4,7 +4,8 @@ triggers a tick differs (docs/hil.md is the contract). SYNC and the command belo
 as the session's profile carries them (`frames_out.py`: on the combined profiles the command is
 held and sent with the next SYNC, in one frame; docs/hil.md "Bus profiles").
 
-Real-time tick k, deadlines d_k = t0 + k h of `time.monotonic_ns`:
+Real-time tick k, deadlines d_k = t0 + k h of `time.monotonic_ns`, t0 half a grid step from the
+kernel's tick (`rt.clock.grid_start`):
 
     sleep to d_k - spin, drain (outside the tick; only with WARM_MIN_NS left), spin to d_k    lateness = wake - d_k
     send SYNC (sync_count = k mod 256)
@@ -152,7 +153,7 @@ def run_realtime(node: Node) -> None:
     meas.set_free_trigger(node.drive_free_trigger)
     if cfg.late_policy != "predict":
         meas.predict = False
-    t0 = clockf() + 2 * h
+    t0 = clock.grid_start(clockf(), h)  # deadlines half a grid step from the kernel's tick (rt/clock.py)
     sup.entered_running(t0)
     node.usage_start = usage.process_usage()
     node.t0_ns = t0

@@ -2,6 +2,7 @@
 (firmware_py.rt). Timing is asserted as orderings, counts and ratios, never absolute times."""
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -99,3 +100,19 @@ def test_sched_fifo_is_refused_for_a_loop_that_spins_most_of_the_period():
 def test_busy_fraction_counts_spin_phase_and_execution():
     assert rt.busy_fraction(1_000_000, 300_000, 200_000, 150_000) == pytest.approx(0.65)
     assert rt.busy_fraction(200_000, 300_000, 50_000) == 1.0
+
+
+def test_the_deadline_grid_keeps_half_a_grid_step_from_the_kernel_tick():
+    """grid_start: the first deadline two periods on, g/2 past the 1 ms grid (g = gcd(h, 1 ms)),
+    so no deadline of the loop falls within g/2 after a whole ms, where every HZ in use ticks."""
+    from firmware_py.rt.clock import TICK_GRID_NS, grid_start
+
+    for rate_hz in (100.0, 200.0, 1000.0, 2000.0, 5000.0, 10000.0):
+        h = int(round(1e9 / rate_hz))
+        g = math.gcd(h, TICK_GRID_NS)
+        for after in (0, 1, 123_456_789, 10**15 + 499_999, 10**15 + 500_001):
+            t0 = grid_start(after, h)
+            assert after + 2 * h <= t0 < after + 2 * h + g
+            after_tick = (t0 + np.arange(4000) * h) % TICK_GRID_NS % g
+            assert after_tick.min() == after_tick.max() == g // 2, (rate_hz, after)
+    assert grid_start(0, 1_000_000) % TICK_GRID_NS == 500_000

@@ -101,6 +101,9 @@ def test_realtime_session_counts_ticks_drops_nothing_and_logs_timing(tmp_path, b
     assert not m.truncated
     assert len(m["/timing"]) == s["ticks"]
     assert len(m["/controller"]) == s["steps"]
+    # every deadline half a grid step from the kernel's tick (rt/clock.py grid_start): at 200 Hz
+    # 500 us past a whole ms of the monotonic clock
+    assert set((m["/timing"]["deadline_ns"] % 1_000_000).tolist()) == {500_000}
     # the summary's timing figures are those of the log's rows: recomputed from the file alone
     again = timing_summary(m["/timing"], m["/timing/baseline"])
     assert again == {k: s[k] for k in again}

@@ -182,7 +182,8 @@ def test_the_loop_suites_calibration_runs_on_the_core_its_loops_run_on(monkeypat
 @pytest.mark.integration
 def test_the_bare_loops_run_on_the_core_the_firmware_loop_runs_on(tmp_path):
     """The firmware loop over each bare loop is a ratio of two tails: both from the same core
-    (core 0 takes the kernel's housekeeping, the other core does not)."""
+    (core 0 takes the kernel's housekeeping, the other core does not), and on the same deadline
+    grid (where the kernel's tick falls against it decides a turn's tail)."""
     from tools.timing.native import compile_native
 
     for lang in ("python", "c"):
@@ -194,6 +195,8 @@ def test_the_bare_loops_run_on_the_core_the_firmware_loop_runs_on(tmp_path):
             continue
         assert "error" not in got, got
         assert got["rt"]["granted"].get("affinity") == [loop_suite.BENCH_CPU], got["rt"]
+        # and on the firmware's deadline grid: 500 us past a whole ms at 1 kHz (rt/clock.py)
+        assert set((got["rows"]["deadline_ns"] % 1_000_000).tolist()) == {500_000}, lang
 
 
 # --------------------------------------------------------------------------- dsmc bench --check

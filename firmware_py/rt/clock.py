@@ -8,17 +8,40 @@ loop's lateness at the cost of `spin_ns` of CPU per period.
 
 All times are integers in ns of `time.monotonic_ns()`; lateness = wake-up time minus the
 absolute deadline (never relative to the previous tick, so errors do not accumulate).
+
+Why the deadline grid has a fixed phase (`grid_start`): the kernel's periodic tick (250 Hz on
+this VM's kernel, `CONFIG_HZ=250`) fires on whole multiples of its period of this clock, and
+its interrupt takes ~30 us here with a Python loop spinning. A loop whose deadlines fall just
+after a tick has that interrupt in its spin, right before the deadline: in 1 s turns at 1 kHz
+with the first deadline 2-10 us after a 4 ms boundary, 225-550 of 1000 ticks were 2-43 us
+late (p99 6-43 us); with it 500 us after, 0-2 (p99 0.14-0.16 us) (AMD EPYC host, 2026-12-24,
+`sleep_until` at 250 us of spin, SCHED_FIFO on core 0). Every HZ in use (100, 250, 1000) ticks
+on the 1 ms grid, so deadlines half a grid step away from it never meet a tick.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
 now_ns = time.monotonic_ns
 
-__all__ = ["now_ns", "sleep_until", "measure_spin_baseline"]
+__all__ = ["now_ns", "sleep_until", "grid_start", "measure_spin_baseline", "TICK_GRID_NS"]
+
+TICK_GRID_NS = 1_000_000
+"""the grid the kernel's tick falls on for every HZ in use (100, 250, 1000): 1 ms"""
+
+
+def grid_start(after_ns: int, h_ns: int) -> int:
+    """The first deadline of a loop of period `h_ns`: the first time at least two periods after
+    `after_ns` that lies g/2 past the grid, g = gcd(h_ns, 1 ms). Every later deadline t0 + k h
+    then lies at least g/2 from the grid (500 us at 1 kHz, 250 at 2 kHz, 50 at 10 kHz), so the
+    kernel's tick lands in a tick's work or sleep, never in its spin (module doc: why)."""
+    g = math.gcd(h_ns, TICK_GRID_NS)
+    t = after_ns + 2 * h_ns
+    return t + (g // 2 - t) % g
 
 
 def sleep_until(deadline_ns: int, spin_ns: int, on_wake=None, wake_min_ns: int = 0) -> int:

@@ -99,7 +99,11 @@ int64_t dsmc_run(void *h, const double *y, int64_t n) {
 int64_t spin_loop(double rate_hz, int64_t ticks, int64_t spin_ns, int64_t *deadline, int64_t *lateness,
                   int64_t *skipped) {
     int64_t h = (int64_t)(1e9 / rate_hz + 0.5);
-    int64_t t0 = now_ns() + 2 * h, k = 0;
+    /* the firmware's grid (firmware_py/rt/clock.py grid_start): g/2 past the 1 ms grid, g = gcd(h, 1 ms) */
+    int64_t g = h, r = 1000000, k = 0;
+    while (r) { int64_t q = g % r; g = r; r = q; }
+    int64_t t0 = now_ns() + 2 * h;
+    t0 += ((g / 2 - t0) % g + g) % g;
     for (int64_t i = 0; i < ticks; i++) {
         int64_t d = t0 + k * h, wake_at = d - spin_ns;
         if (wake_at > now_ns()) {

@@ -26,7 +26,7 @@ def python_loop(rate_hz: float, ticks: int, spin_ns: int) -> tuple[np.ndarray, n
     h = int(round(1e9 / rate_hz))
     dl, late, skip = (np.zeros(ticks, np.int64) for _ in range(3))
     sleep_until, now = clock.sleep_until, clock.now_ns
-    t0 = now() + 2 * h
+    t0 = clock.grid_start(now(), h)  # the firmware's grid (rt/clock.py)
     k = 0
     for i in range(ticks):
         d = t0 + k * h
