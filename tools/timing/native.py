@@ -96,14 +96,10 @@ int64_t dsmc_run(void *h, const double *y, int64_t n) {
 
 /* The bare sleep-and-spin loop of tools/timing/spin.py: sleep to d_k - spin, spin to d_k;
    lateness = wake - d_k; deadlines already passed are skipped, never caught up. */
-int64_t spin_loop(double rate_hz, int64_t ticks, int64_t spin_ns, int64_t *deadline, int64_t *lateness,
-                  int64_t *skipped) {
-    int64_t h = (int64_t)(1e9 / rate_hz + 0.5);
-    /* the firmware's grid (firmware_py/rt/clock.py grid_start): g/2 past the 1 ms grid, g = gcd(h, 1 ms) */
-    int64_t g = h, r = 1000000, k = 0;
-    while (r) { int64_t q = g % r; g = r; r = q; }
-    int64_t t0 = now_ns() + 2 * h;
-    t0 += ((g / 2 - t0) % g + g) % g;
+int64_t spin_loop(double rate_hz, int64_t ticks, int64_t spin_ns, int64_t t0, int64_t *deadline,
+                  int64_t *lateness, int64_t *skipped) {
+    /* t0: the first deadline, on the firmware's grid (firmware_py/rt/clock.py grid_start) */
+    int64_t h = (int64_t)(1e9 / rate_hz + 0.5), k = 0;
     for (int64_t i = 0; i < ticks; i++) {
         int64_t d = t0 + k * h, wake_at = d - spin_ns;
         if (wake_at > now_ns()) {
@@ -160,10 +156,11 @@ def compile_native() -> Native | str:
     if r.returncode != 0:
         shutil.rmtree(d, ignore_errors=True)
         return f"{cc} failed: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}"
-    return Native(_declare(ctypes.CDLL(so)), so, cc, d)
+    return Native(declare(ctypes.CDLL(so)), so, cc, d)
 
 
-def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
+def declare(lib: ctypes.CDLL) -> ctypes.CDLL:
+    """The C signatures, declared once for every loader of the library (the bench, spin.py)."""
     p, i64, dbl = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
     lib.dsmc_new.restype = p
     lib.dsmc_new.argtypes = [ctypes.c_int] * 4 + [p, p, p, dbl, dbl]
@@ -173,7 +170,7 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.dsmc_run.restype = i64
     lib.dsmc_run.argtypes = [p, p, i64]
     lib.spin_loop.restype = i64
-    lib.spin_loop.argtypes = [dbl, i64, i64, p, p, p]
+    lib.spin_loop.argtypes = [dbl, i64, i64, i64, p, p, p]
     return lib
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from firmware_py.logs.topics import TIMING
 from firmware_py.rt import clock, sched
+from tools.timing.native import declare
 
 
 def python_loop(rate_hz: float, ticks: int, spin_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,12 +42,12 @@ def python_loop(rate_hz: float, ticks: int, spin_ns: int) -> tuple[np.ndarray, n
 
 
 def c_loop(lib_path: str, rate_hz: float, ticks: int, spin_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The same loop in C (tools/timing/native.py `spin_loop`)."""
-    lib = ctypes.CDLL(lib_path)
-    lib.spin_loop.restype = ctypes.c_int64
-    lib.spin_loop.argtypes = [ctypes.c_double, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3
+    """The same loop in C (tools/timing/native.py `spin_loop`), its first deadline on the
+    firmware's grid (CLOCK_MONOTONIC is `time.monotonic_ns`'s clock)."""
+    lib = declare(ctypes.CDLL(lib_path))
     dl, late, skip = (np.zeros(ticks, np.int64) for _ in range(3))
-    lib.spin_loop(rate_hz, ticks, spin_ns, dl.ctypes.data, late.ctypes.data, skip.ctypes.data)
+    t0 = clock.grid_start(clock.now_ns(), int(round(1e9 / rate_hz)))
+    lib.spin_loop(rate_hz, ticks, spin_ns, t0, dl.ctypes.data, late.ctypes.data, skip.ctypes.data)
     return dl, late, skip
 
 
