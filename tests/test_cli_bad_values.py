@@ -125,6 +125,8 @@ def issue_rows(tmp: Path) -> list[tuple]:
         ("dsmc campaign", "bad address", "--scheduler", DSMC + ["campaign", "--spec", GAIN, "--out", out,
                                                                   "--scheduler", "tcp://nowhere"]),
         ("dsmc bench", "unknown suite", "--only", DSMC + ["bench", "--only", "nosuch"]),
+        ("dsmc bench", "not with --check", "--loop-keep-turns",
+         DSMC + ["bench", "--check", str(ROOT / "tools" / "bench_baseline.json"), "--loop-keep-turns", "--out", out]),
         ("dsmc dbc", "two actions", "--write", DSMC + ["dbc", "--write", "--check"]),
         ("python -m firmware_py", "unwritable path", "--log", node + ["--log", UNWRITABLE_DIR + "/c.mcap"]),
         ("python -m firmware_py", "unwritable path", "--summary", node + ["--summary", UNWRITABLE_DIR + "/c.json"]),

@@ -199,6 +199,29 @@ def test_the_bare_loops_run_on_the_core_the_firmware_loop_runs_on(tmp_path):
         assert set((got["rows"]["deadline_ns"] % 1_000_000).tolist()) == {500_000}, lang
 
 
+@pytest.mark.integration
+def test_the_loop_suite_keeps_every_turn_with_the_firmware_loops_own_sleep_traced(tmp_path):
+    """`--loop-keep-turns`: the rows of every turn stay, and the firmware's trace is of the
+    loop's own sleep (the function the loop binds, replaced in the node's process): one row per
+    tick, its deadline and wake-up the /timing row's, its steps in order."""
+    from tools.timing.calibration import Calibration
+
+    res = loop_suite.run(tmp_path, Calibration(), "no C loop in this test", rates=(1000.0,), seconds=0.4,
+                         rounds=1, variants="auto", generous_s=0.5, keep_turns=True)
+    kept = tmp_path / "loop" / "turns"
+    assert res["config"]["turns_kept"] == str(kept)
+    assert (kept / "1000-auto-spin_python-0.npy").exists() and (kept / "generous.rows.npy").exists()
+    rows = np.load(kept / "1000-auto-firmware-0.rows.npy")
+    trace = np.load(kept / "1000-auto-firmware-0.rows.sleep.npy")
+    assert len(rows) >= 300 and len(trace) == len(rows)
+    assert np.array_equal(trace["deadline_ns"], rows["deadline_ns"])
+    assert np.array_equal(trace["wake_ns"] - trace["deadline_ns"], rows["lateness_ns"])
+    steps = [trace[n] for n in ("sleep_from_ns", "slept_ns", "spin_from_ns", "wake_ns")]
+    assert all((a <= b).all() for a, b in zip(steps, steps[1:]))
+    assert (trace["wake_ns"] >= trace["deadline_ns"]).all()
+    assert not list((tmp_path / "loop").glob("loop-*")), "the work folder was moved, not left beside"
+
+
 # --------------------------------------------------------------------------- dsmc bench --check
 SMALL = ["--kernel-rounds", "30", "--loop-rates", "10000", "--loop-seconds", "0.6", "--loop-rounds", "1",
          "--loop-variants", "auto", "--generous-s", "2"]

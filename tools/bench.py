@@ -34,6 +34,7 @@ from tools.progress import bar
 from tools.timing import check as chk
 from tools.timing import plants, schema, suites
 from tools.timing.calibration import Calibration
+from tools.timing.ratios import target_verdict
 
 SUITES = ("calibration", "kernel", "loop", "plant", "study", "codec", "link", "log", "mavlink", "gains", "rt",
           "hil", "lockstep", "campaign", "gainfuzz")
@@ -90,6 +91,8 @@ class BenchOptions:
     loop_variants: str = param("each", help="loop suite: each (with all RT measures, none, and without each "
                                "granted one), basic (all and none) or auto (all)", choices=("each", "basic", "auto"))
     generous_s: float = param(3.0, help="loop suite: seconds of the 200 Hz counting session", unit="s", gt=0, le=600)
+    loop_keep_turns: bool = param(False, help="loop suite: keep every turn's rows in OUT/loop/turns/ (the firmware's "
+                                  "with a trace of its sleep: where a late tick lost its time)")
     hil_rates: tuple = param((1000.0, 2000.0, 5000.0), help="rates of the HIL timing sessions", kind="floats",
                              unit="Hz", gt=0, le=MAX_RATE_HZ)
     hil_duration: float = param(10.0, help="seconds per HIL timing session", unit="s", gt=0, le=600)
@@ -111,6 +114,9 @@ class BenchOptions:
             raise ParamError("--any-machine: only with --check")
         if self.tolerance and not self.check:
             raise ParamError(f"--tolerance {self.tolerance[0]!r}: only with --check")
+        if self.loop_keep_turns and modes:
+            raise ParamError(f"--loop-keep-turns: not with {modes[0]} (a check measures with the baseline's settings, "
+                             "and the sleep's trace adds to the tick it judges)")
         if len(self.spread) == 1:
             raise ParamError(f"--spread {self.spread[0]}: needs at least two runs")
         if self.spread:
@@ -147,8 +153,8 @@ class BenchOptions:
         return {"suites": sorted(set(only) | {"calibration"}, key=SUITES.index), "kernel_rounds": self.kernel_rounds,
                 "loop_rates_hz": list(self.loop_rates), "loop_seconds": self.loop_seconds,
                 "loop_rounds": self.loop_rounds, "loop_variants": self.loop_variants, "generous_s": self.generous_s,
-                "hil_rates_hz": list(self.hil_rates), "hil_duration_s": self.hil_duration,
-                "hil_cooldown_s": self.hil_cooldown, "fuzz_files": self.fuzz_files, "fuzz_seed": self.fuzz_seed}
+                "loop_keep_turns": self.loop_keep_turns, "hil_rates_hz": list(self.hil_rates),
+                "hil_duration_s": self.hil_duration, "hil_cooldown_s": self.hil_cooldown, "fuzz_files": self.fuzz_files, "fuzz_seed": self.fuzz_seed}
 
 
 def measure(cfg: dict, out: Path) -> dict:
@@ -167,7 +173,8 @@ def measure(cfg: dict, out: Path) -> dict:
         "loop": lambda: loop_suite.run(out, cal, native, rates=tuple(cfg["loop_rates_hz"]),
                                        seconds=cfg["loop_seconds"], rounds=cfg["loop_rounds"],
                                        variants=cfg["loop_variants"],
-                                       generous_s=cfg["generous_s"], plant=plant_text),
+                                       generous_s=cfg["generous_s"], plant=plant_text,
+                                       keep_turns=cfg.get("loop_keep_turns", False)),
         "plant": suites.plant, "study": lambda: suites.study(out), "codec": suites.codec, "link": suites.link,
         "log": lambda: suites.log(out), "gains": lambda: suites.gains(out), "rt": suites.rt,
         "hil": lambda: suites.hil(out, cfg["hil_duration_s"], tuple(cfg["hil_rates_hz"]), cfg["hil_cooldown_s"]),
@@ -211,7 +218,8 @@ def measure(cfg: dict, out: Path) -> dict:
 
 def ratio_lines(doc: dict) -> list[str]:
     """The firmware loop's lateness over each bare loop's, per rate, with the interval over the
-    turns and the typical turn's where there were enough of them (tools/timing/ratios.py)."""
+    turns, the typical turn's and the quiet turns' where there were enough of them, and the verdict on
+    the figure to reach where one is set (tools/timing/ratios.py)."""
     out = []
     loop = doc.get("loop") if isinstance(doc.get("loop"), dict) else {}
     for rate, per in loop.items():
@@ -228,7 +236,15 @@ def ratio_lines(doc: dict) -> list[str]:
             tm = r.get("turn_median") or {}
             if tm.get("p99") is not None and tm.get("p999") is not None:
                 parts.append(f"typical turn p99 {tm['p99']:.3g}, p99.9 {tm['p999']:.3g}")
+            qt = r.get("quiet") or {}
+            if qt.get("p99") is not None and qt.get("p999") is not None:
+                aside = qt.get("set_aside") or {}
+                parts.append(f"{qt['rounds']} quiet turns p99 {qt['p99']:.3g}, p99.9 {qt['p999']:.3g} (set aside: "
+                             f"firmware {len(aside.get('firmware', []))}, {ref} {len(aside.get('reference', []))})")
             out.append(f"loop.{rate} firmware lateness over {ref}, {r['rounds']} turns: {', '.join(parts)}")
+            verdict = target_verdict(float(rate), ref, r)
+            if verdict:
+                out.append(f"loop.{rate} firmware lateness over {ref}: {verdict}")
     return out
 
 

@@ -8,7 +8,10 @@ Spin loops: `spin.py`, the node's spin margin and RT measures for the rate. Ever
 variant) runs its three loops back to back, in an order that rotates, for `seconds / rounds`
 each, `rounds` times: a slow phase of the host hits the three alike. Percentiles are over all
 ticks of all rounds (`logs.stats.timing_summary`, the node's own definition); the firmware's
-over each bare loop's with a 95 % interval over the rounds (`ratios.py`).
+over each bare loop's with a 95 % interval over the rounds, the typical turn's and the quiet
+turns' (`ratios.py`: a spell of the host on one loop's turn is set aside with its round). With
+`keep_turns` (`dsmc bench --loop-keep-turns`) every turn's rows stay, the firmware's with the
+probe's trace of its sleep: where a late tick lost its time.
 
 The generous rate (200 Hz) is for the counts a check compares exactly: one session of the
 firmware loop with tracemalloc read at its ticks N and 2N (memory kept per tick), its gc
@@ -73,10 +76,11 @@ def _py(*args: str) -> list[str]:
 
 
 def run_firmware(gains: Path, seconds: float, folder: Path, tag: str, *, rt: str = "auto", rt_skip: str = "",
-                 alloc_ticks: int = 0, tick_cpu: bool = False, plant: str = "",
+                 alloc_ticks: int = 0, tick_cpu: bool = False, plant: str = "", sleep_trace: bool = False,
                  node_args: tuple[str, ...] = ()) -> dict:
     """One session of the real node against the scripted drive: the probe's document, with
-    the /timing rows under "rows" (None if the session failed: "error" says why)."""
+    the /timing rows under "rows" and with `sleep_trace` the probe's trace of the loop's sleep
+    under "sleep" (None if the session failed: "error" says why)."""
     bus = allocate_session_bus()
     probe, rows = folder / f"{tag}.probe.json", folder / f"{tag}.rows.npy"
     peer = subprocess.Popen(_py("tools.timing.peer", "--bus", bus, "--max-s", f"{seconds + 60:g}",
@@ -92,6 +96,8 @@ def run_firmware(gains: Path, seconds: float, folder: Path, tag: str, *, rt: str
             cmd.append("--tick-cpu")
         if plant:
             cmd += ["--plant", plant]
+        if sleep_trace:
+            cmd.append("--sleep-trace")
         cmd += ["--", "--bus", bus, "--gains", str(gains), "--duration", f"{seconds:g}", "--baseline-s", "0",
                 "--rt", rt, "--cpu", str(BENCH_CPU), *NODE_TIMEOUTS]
         if rt_skip:
@@ -105,6 +111,8 @@ def run_firmware(gains: Path, seconds: float, folder: Path, tag: str, *, rt: str
         cpu = rows.with_name(rows.name.removesuffix(".npy") + ".cpu.npy")
         if cpu.exists():
             doc["tick_cpu_ns"] = np.load(cpu)
+        if sleep_trace:
+            doc["sleep"] = np.load(rows.with_name(rows.name.removesuffix(".npy") + ".sleep.npy"))
         return doc
     finally:
         try:
@@ -158,8 +166,10 @@ def _figures(rows_list: list[np.ndarray], loop: str) -> dict:
 
 
 def run(out: Path, calibration: Calibration, native: Native | str, *, rates=RATES_HZ, seconds: float = 2.0,
-        rounds: int = 2, variants: str = "each", generous_s: float = 2.0, plant: str = "") -> dict:
-    """The loop suite's figures (schema.py: loop.*)."""
+        rounds: int = 2, variants: str = "each", generous_s: float = 2.0, plant: str = "",
+        keep_turns: bool = False) -> dict:
+    """The loop suite's figures (schema.py: loop.*). With `keep_turns`, every turn's rows stay
+    in `out`/loop/turns/ (KEPT_TURNS), the firmware's with the trace of its sleep."""
     folder = out / "loop"
     folder.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="loop-", dir=folder))
@@ -182,7 +192,8 @@ def run(out: Path, calibration: Calibration, native: Native | str, *, rates=RATE
                     calibration.block()
                     tag = f"{rate:g}-{vname}-{loop}-{rnd}"
                     if loop == "firmware":
-                        doc = run_firmware(gains, seg, work, tag, rt=rt, rt_skip=skip, plant=plant)
+                        doc = run_firmware(gains, seg, work, tag, rt=rt, rt_skip=skip, plant=plant,
+                                           sleep_trace=keep_turns)
                     else:
                         doc = run_spin("python" if loop == "spin_python" else "c", rate, seg, spin_us, phase_us,
                                        work, tag, native, rt=rt, rt_skip=skip)
@@ -213,8 +224,20 @@ def run(out: Path, calibration: Calibration, native: Native | str, *, rates=RATE
         per_loop["spin_us"], per_loop["phase_us"] = spin_us, phase_us
         res[f"{rate:g}"] = per_loop
     res[f"{GENEROUS_HZ:g}"] = {"firmware": generous_counts(folder, work, generous_s, plant=plant)}
-    _clean(work)
+    if keep_turns:
+        kept = folder / "turns"
+        if kept.exists():
+            _clean(kept)
+        work.rename(kept)
+        res["config"]["turns_kept"] = str(kept)
+    else:
+        _clean(work)
     return res
+
+
+KEPT_TURNS = """<rate>-<variant>-<loop>-<round>: the firmware's turn as .rows.npy (its /timing rows),
+.sleep.npy (probe.SLEEP_TRACE) and .probe.json; a bare loop's as .npy (spin.py's rows); the
+200 Hz counting session as generous.*"""
 
 
 GENEROUS_NODE_ARGS = ("--sync-wait", "block", "--spin-us", "100")

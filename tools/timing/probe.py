@@ -12,6 +12,12 @@ wrapped for this node only; with --tick-cpu it also reads the thread's CPU time 
 first ticks' one-time allocations (first frames of each id, lazy imports) are outside the
 window. PROBE.json: the exit code, ticks, steps, gc collections,
 allocation, the RT measures granted and the node's summary; ROWS.npy: the loop's /timing rows.
+
+With --sleep-trace, `rt.clock.sleep_until` (which the loop binds when it starts) is replaced
+by the same sleep timed at each of its steps, and ROWS.sleep.npy holds one row per call
+(SLEEP_TRACE: monotonic ns): a tick late with margin still left when its spin began lost the
+time inside the spin, a loop of clock reads the bare loops share, so the machine took it, not
+the tick's work. It adds four clock reads and a row store (~1 us) to each tick.
 """
 from __future__ import annotations
 
@@ -29,6 +35,41 @@ LOOP: dict[str, Any] = {}
 
 
 MAX_TICKS_CPU = 1 << 16
+SLEEP_TRACE = np.dtype([("deadline_ns", np.int64), ("sleep_from_ns", np.int64), ("slept_ns", np.int64),
+                        ("spin_from_ns", np.int64), ("wake_ns", np.int64)])
+"""--sleep-trace rows: the deadline; when the sleep began; when it ended (= sleep_from_ns without a
+sleep); when the spin began (after the drain `on_wake` ran, if it did); the wake-up returned"""
+
+
+def traced_sleep_until(trace: np.ndarray, used: list[int]):
+    """`rt.clock.sleep_until` with the time of each of its steps stored in `trace` (SLEEP_TRACE),
+    `used[0]` rows so far; the same steps in the same order, so the loop's timing is the same
+    but for the reads and the store."""
+    from firmware_py.rt import clock
+
+    now, sleep, cap = clock.now_ns, time.sleep, len(trace)
+    deadline_f, sleep_f, slept_f, spin_f, wake_f = (trace[n] for n in SLEEP_TRACE.names)
+
+    def sleep_until(deadline_ns: int, spin_ns: int, on_wake=None, wake_min_ns: int = 0) -> int:
+        t_from = now()
+        t_slept = t_spin = t_from
+        remaining = deadline_ns - spin_ns - t_from
+        if remaining > 0:
+            sleep(remaining * 1e-9)
+            t_slept = t_spin = now()
+            if on_wake is not None and deadline_ns - t_slept >= wake_min_ns:
+                on_wake()
+                t_spin = now()
+        t = now()
+        while t < deadline_ns:
+            t = now()
+        i = used[0]
+        if i < cap:
+            deadline_f[i], sleep_f[i], slept_f[i], spin_f[i], wake_f[i] = deadline_ns, t_from, t_slept, t_spin, t
+            used[0] = i + 1
+        return t
+
+    return sleep_until
 
 
 def _observe(run, alloc_ticks: int, tick_cpu: bool):
@@ -110,7 +151,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="tracemalloc from the loop's tick N to tick 2N (0: off)")
     ap.add_argument("--tick-cpu", action="store_true", help="the thread's CPU time of every tick (ROWS: cpu_ns)")
     ap.add_argument("--plant", default="", help="planted regressions (tools/timing/plants.py)")
+    ap.add_argument("--sleep-trace", action="store_true",
+                    help="time each step of the loop's sleep (ROWS.sleep.npy: SLEEP_TRACE; needs --rows)")
     a = ap.parse_args(argv[:i])
+    if a.sleep_trace and not a.rows:
+        sys.stderr.write("python -m tools.timing.probe: error: --sleep-trace needs --rows\n")
+        return 2
     from firmware_py import node as node_module
     from firmware_py.__main__ import main as node_main
     from tools.timing import plants
@@ -119,6 +165,11 @@ def main(argv: list[str] | None = None) -> int:
         plants.apply(plants.parse(a.plant))
     node_module.run_realtime = _observe(node_module.run_realtime, a.alloc_ticks, a.tick_cpu)
     node_module.run_lockstep = _observe(node_module.run_lockstep, a.alloc_ticks, a.tick_cpu)
+    trace, used = np.zeros(MAX_TICKS_CPU, SLEEP_TRACE), [0]
+    if a.sleep_trace:
+        from firmware_py.rt import clock
+
+        clock.sleep_until = traced_sleep_until(trace, used)
     code = node_main(argv[i + 1:])
     node = LOOP.pop("node", None)
     rows = LOOP.pop("rows", None)
@@ -127,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         np.save(a.rows, rows)
         if cpu is not None:
             np.save(a.rows.removesuffix(".npy") + ".cpu.npy", cpu)
+        if a.sleep_trace:
+            np.save(a.rows.removesuffix(".npy") + ".sleep.npy", trace[: used[0]])
     doc = {"exit_code": code, "loop": LOOP, "planted": plants.ACTIVE,
            "rt": node.rt_info if node is not None else {},
            "summary": node.summary_doc if node is not None else {}}

@@ -49,8 +49,8 @@ def kernel_table(runs: list[dict]) -> str:
 
 def loop_table(runs: list[dict], names: list[str]) -> str:
     """Per run and rate: lateness p50 / p99 / p99.9 and overruns of the three loops, the tick's work."""
-    out = ["| run | rate | firmware lateness p50 / p99 / p99.9 us, overruns % | spin_python | spin_c | firmware exec p50 us | p99 / p99.9 firmware over spin_python (95 % interval over the turns) | typical turn p99 / p99.9 |",
-           "|---|---|---|---|---|---|---|---|"]
+    out = ["| run | rate | firmware lateness p50 / p99 / p99.9 us, overruns % | spin_python | spin_c | firmware exec p50 us | p99 / p99.9 firmware over spin_python (95 % interval over the turns) | typical turn p99 / p99.9 | quiet turns p99 / p99.9 (kept of all) |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for n, r in zip(names, runs):
         lp = r.get("loop", {})
         for rate in [k for k in lp if k not in ("config", "200")]:
@@ -66,8 +66,11 @@ def loop_table(runs: list[dict], names: list[str]) -> str:
             shown = [_fmt(ratio.get(q)) + (f" ({_fmt(ci[q][0])}-{_fmt(ci[q][1])})" if q in ci else "")
                      for q in ("p99", "p999")]
             tm = ratio.get("turn_median") or {}
+            qt = ratio.get("quiet") or {}
+            quiet = (f"{_fmt(qt.get('p99'))} / {_fmt(qt.get('p999'))} ({qt['rounds']} of {ratio['rounds']})"
+                     if qt else "-")
             out.append(f"| {n} | {rate} | {' | '.join(cells)} | {_fmt((fw.get('exec_us') or {}).get('p50'))} | "
-                       f"{shown[0]} / {shown[1]} | {_fmt(tm.get('p99'))} / {_fmt(tm.get('p999'))} |")
+                       f"{shown[0]} / {shown[1]} | {_fmt(tm.get('p99'))} / {_fmt(tm.get('p999'))} | {quiet} |")
     return "\n".join(out)
 
 
