@@ -154,7 +154,8 @@ class BenchOptions:
                 "loop_rates_hz": list(self.loop_rates), "loop_seconds": self.loop_seconds,
                 "loop_rounds": self.loop_rounds, "loop_variants": self.loop_variants, "generous_s": self.generous_s,
                 "loop_keep_turns": self.loop_keep_turns, "hil_rates_hz": list(self.hil_rates),
-                "hil_duration_s": self.hil_duration, "hil_cooldown_s": self.hil_cooldown, "fuzz_files": self.fuzz_files, "fuzz_seed": self.fuzz_seed}
+                "hil_duration_s": self.hil_duration, "hil_cooldown_s": self.hil_cooldown,
+                "fuzz_files": self.fuzz_files, "fuzz_seed": self.fuzz_seed}
 
 
 def measure(cfg: dict, out: Path) -> dict:

@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         plants.apply(plants.parse(a.plant))
     node_module.run_realtime = _observe(node_module.run_realtime, a.alloc_ticks, a.tick_cpu)
     node_module.run_lockstep = _observe(node_module.run_lockstep, a.alloc_ticks, a.tick_cpu)
-    trace, used = np.zeros(MAX_TICKS_CPU, SLEEP_TRACE), [0]
+    trace, used = np.zeros(MAX_TICKS_CPU if a.sleep_trace else 0, SLEEP_TRACE), [0]
     if a.sleep_trace:
         from firmware_py.rt import clock
 

@@ -70,6 +70,13 @@ def _pooled_percentiles(rounds: list[np.ndarray], pick: np.ndarray) -> np.ndarra
     return np.percentile(np.concatenate([rounds[i] for i in pick]), [q for _, q in PERCENTILES])
 
 
+def _pooled_ratio(fw: list[np.ndarray], ref: list[np.ndarray], pick: np.ndarray) -> dict:
+    """{p50, p99, p999}: the firmware's pooled percentile over the reference's, over the rounds
+    `pick` (None where the reference's is 0)."""
+    num, den = _pooled_percentiles(fw, pick), _pooled_percentiles(ref, pick)
+    return {k: round(float(a / b), 3) if b > 0 else None for (k, _), a, b in zip(PERCENTILES, num, den)}
+
+
 def lateness_ratio(firmware: dict[int, np.ndarray], reference: dict[int, np.ndarray]) -> dict:
     """{p50, p99, p999}: the firmware's pooled lateness percentile over the reference loop's,
     `ci95` {p50: [lo, hi], ...} over the rounds both ran, `turn_median` {p50, ...} and `quiet`
@@ -84,10 +91,7 @@ def lateness_ratio(firmware: dict[int, np.ndarray], reference: dict[int, np.ndar
     ref = [np.asarray(reference[r], np.float64) for r in common]
     if not all(len(a) for a in fw) or not all(len(a) for a in ref):
         return out
-    every = np.arange(len(common))
-    num, den = _pooled_percentiles(fw, every), _pooled_percentiles(ref, every)
-    for (k, _), a, b in zip(PERCENTILES, num, den):
-        out[k] = round(float(a / b), 3) if b > 0 else None
+    out.update(_pooled_ratio(fw, ref, np.arange(len(common))))
     if len(common) < MIN_ROUNDS:
         return out
     out["turn_median"] = _turn_median(fw, ref)
@@ -135,10 +139,7 @@ def _quiet(fw: list[np.ndarray], ref: list[np.ndarray], rounds: list[int]) -> di
                       "reference": [rounds[i] for i in np.flatnonzero(d_ref)]}}
     if len(keep) < max(MIN_ROUNDS, (len(rounds) + 1) // 2):
         return out
-    num, den = _pooled_percentiles(fw, keep), _pooled_percentiles(ref, keep)
-    for (k, _), a, b in zip(PERCENTILES, num, den):
-        out[k] = round(float(a / b), 3) if b > 0 else None
-    return out
+    return out | _pooled_ratio(fw, ref, keep)
 
 
 def target_verdict(rate_hz: float, reference: str, ratio: dict) -> str | None:
